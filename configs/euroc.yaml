@@ -1,0 +1,25 @@
+# EuRoC MAV drone rig (VI-Sensor, grayscale, 20 Hz), after rectification of cam0/cam1 with their
+# sensor.yaml calibration (alpha 0): what EurocReader yields for V1_01.
+rig:
+  name: euroc-mav
+  width: 752
+  height: 480
+  fx: 436.2443
+  fy: 436.2443
+  cx: 364.4412
+  cy: 256.9517
+  baseline_m: 0.1101
+  channels: 1
+  rate_hz: 20.0
+  T_body_cam:
+    - [0.0, 0.0, 1.0, 0.0]
+    - [1.0, 0.0, 0.0, 0.0]
+    - [0.0, 1.0, 0.0, 0.0]
+    - [0.0, 0.0, 0.0, 1.0]
+stereo:
+  max_depth_m: 30.0
+  num_disparities: 64
+tracking:
+  frame_interval: 5
+submap:
+  length_m: 100.0

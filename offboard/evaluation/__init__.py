@@ -1,0 +1,1 @@
+"""Trajectory and map metrics, and the evaluation report (JSON + Markdown + plot)."""

@@ -1,0 +1,255 @@
+"""Typed, validated configuration loaded from the YAML files in ``configs/``.
+
+A file may start with ``extends: other.yaml`` (a path relative to it): the other file is loaded
+first and this one is merged over it, key by key. Command-line overrides ``key.sub=value`` are
+merged last; their values are parsed as YAML scalars (``rig.fx=500``, ``sim.world=indoor``).
+Any unknown key, wrong type or impossible value raises :class:`ConfigError` naming the key and
+the file. Defaults are the paper's settings (LSG-SLAM, see DESIGN.md).
+"""
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+from typing import Any, Literal, Optional
+
+import numpy as np
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from .geometry.camera import PinholeIntrinsics, StereoCalibration
+from .geometry.se3 import is_rigid
+
+
+class ConfigError(ValueError):
+    """A configuration file or override is malformed; the message names the key and the file."""
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
+
+
+# Camera -> body (FRD) for a forward-looking camera: body x (forward) = camera z,
+# body y (right) = camera x, body z (down) = camera y.
+FORWARD_CAMERA_T_BODY_CAM = [[0.0, 0.0, 1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
+
+
+class RigConfig(_Section):
+    """The rectified stereo rig: shared pinhole intrinsics of both images, baseline, extrinsic."""
+
+    name: str = "rig"
+    width: int = Field(gt=0)
+    height: int = Field(gt=0)
+    fx: float = Field(gt=0)
+    fy: float = Field(gt=0)
+    cx: float
+    cy: float
+    baseline_m: float = Field(gt=0, description="distance between the two camera centers")
+    channels: Literal[1, 3] = 1
+    rate_hz: float = Field(default=10.0, gt=0)
+    T_body_cam: list[list[float]] = Field(
+        default_factory=lambda: copy.deepcopy(FORWARD_CAMERA_T_BODY_CAM),
+        description="4x4 pose of the left camera in the vehicle body frame (FRD)")
+
+    @field_validator("T_body_cam")
+    @classmethod
+    def _rigid(cls, v: list[list[float]]) -> list[list[float]]:
+        if not is_rigid(np.array(v, dtype=np.float64) if np.shape(v) == (4, 4) else np.zeros((3, 3)), tol=1e-4):
+            raise ValueError("must be a 4x4 rigid transform (orthonormal rotation, last row 0 0 0 1)")
+        return v
+
+    @property
+    def calibration(self) -> StereoCalibration:
+        return StereoCalibration(PinholeIntrinsics(self.fx, self.fy, self.cx, self.cy, self.width, self.height),
+                                 self.baseline_m)
+
+    @property
+    def T_body_cam_matrix(self) -> np.ndarray:
+        return np.array(self.T_body_cam, dtype=np.float64)
+
+
+class StereoConfig(_Section):
+    """Dense stereo depth."""
+
+    max_depth_m: float = Field(default=30.0, gt=0, description="depths beyond are invalid (paper: 30 m)")
+    num_disparities: int = Field(default=128, gt=0, multiple_of=16)
+    block_size: int = Field(default=5, ge=1)
+
+    @field_validator("block_size")
+    @classmethod
+    def _odd(cls, v: int) -> int:
+        if v % 2 == 0:
+            raise ValueError("must be odd")
+        return v
+
+
+class FeatureConfig(_Section):
+    max_keypoints: int = Field(default=512, gt=0, description="paper: 512")
+
+
+class TrackingConfig(_Section):
+    """Gaussian-splatting tracking: Adam on the current pose, L = L_render + alpha * L_warp."""
+
+    iterations: int = Field(default=50, gt=0)
+    lambda_color: float = Field(default=1.0, ge=0)
+    lambda_depth: float = Field(default=0.2, ge=0)
+    gamma: float = Field(default=10.0, ge=0, description="weight of the descriptor term in L_warp")
+    alpha: float = Field(default=10.0, ge=0, description="weight of L_warp")
+    silhouette_threshold: float = Field(default=0.99, gt=0, lt=1)
+    frame_interval: int = Field(default=2, gt=0, description="paper: 2 on KITTI, 5 on EuRoC")
+
+
+class MappingConfig(_Section):
+    iterations: int = Field(default=100, gt=0, description="optimization iterations per keyframe")
+
+
+class SubmapConfig(_Section):
+    length_m: float = Field(default=150.0, gt=0, description="trajectory length that closes a submap")
+
+
+class LoopConfig(_Section):
+    min_inliers: int = Field(default=100, gt=0)
+    top_k: int = Field(default=5, gt=0)
+
+
+class TrajectorySourceConfig(_Section):
+    """Where the simulated flight goes: a trajectory file, or a procedural path."""
+
+    kind: Literal["file", "loop", "survey"] = "loop"
+    path: Optional[str] = Field(default=None, description="trajectory file, relative to the config file")
+    format: Optional[Literal["kitti", "euroc", "tum"]] = None
+    times_path: Optional[str] = Field(default=None, description="KITTI format: times file (else rig.rate_hz)")
+    T_traj_cam: Optional[list[list[float]]] = Field(
+        default=None, description="4x4 pose of the left camera in the trajectory's body frame (EuRoC: T_BS)")
+    start_s: float = Field(default=0.0, ge=0)
+    num_frames: int = Field(default=300, gt=0)
+    camera_height_m: float = Field(default=1.65, gt=0, description="KITTI-format files: camera above ground")
+    speed_mps: float = Field(default=5.0, gt=0, description="procedural paths")
+    size_m: float = Field(default=60.0, gt=0, description="procedural paths: loop diameter / survey side")
+    altitude_m: float = Field(default=1.65, gt=0, description="procedural paths: camera above ground")
+
+    @field_validator("T_traj_cam")
+    @classmethod
+    def _rigid(cls, v):
+        return None if v is None else RigConfig._rigid(v)
+
+    @model_validator(mode="after")
+    def _file_needs_path(self) -> "TrajectorySourceConfig":
+        if self.kind == "file" and (self.path is None or self.format is None):
+            raise ValueError("kind 'file' needs both 'path' and 'format'")
+        return self
+
+
+class SensorEffectsConfig(_Section):
+    noise_sigma: float = Field(default=1.0, ge=0, description="gaussian pixel noise, in 8-bit gray levels")
+    exposure_variation: float = Field(default=0.0, ge=0, lt=1, description="relative amplitude of gain drift")
+    motion_blur_samples: int = Field(default=1, ge=1, description="sub-frame renders averaged (1 = off)")
+    exposure_time_s: float = Field(default=0.01, ge=0)
+
+
+class SimConfig(_Section):
+    world: Literal["urban", "indoor"] = "urban"
+    seed: int = 0
+    trajectory: TrajectorySourceConfig = TrajectorySourceConfig()
+    sensor: SensorEffectsConfig = SensorEffectsConfig()
+    image_format: Literal["png", "raw"] = "png"
+
+
+class Config(_Section):
+    """The whole configuration. ``source`` is the file it was loaded from (None if built in code)."""
+
+    rig: RigConfig
+    stereo: StereoConfig = StereoConfig()
+    features: FeatureConfig = FeatureConfig()
+    tracking: TrackingConfig = TrackingConfig()
+    mapping: MappingConfig = MappingConfig()
+    submap: SubmapConfig = SubmapConfig()
+    loop: LoopConfig = LoopConfig()
+    sim: Optional[SimConfig] = None
+    source: Optional[str] = None
+
+    def resolve_path(self, p: str) -> Path:
+        """A path from the config, relative to the folder of the file it was loaded from."""
+        path = Path(p)
+        if path.is_absolute() or self.source is None:
+            return path
+        return (Path(self.source).parent / path).resolve()
+
+
+def _read_yaml(path: Path) -> dict[str, Any]:
+    try:
+        text = path.read_text()
+    except OSError as e:
+        raise ConfigError(f"{path}: cannot read config file: {e.strerror}") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        where = f" line {mark.line + 1}" if mark is not None else ""
+        raise ConfigError(f"{path}:{where}: invalid YAML: {getattr(e, 'problem', e)}") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: the top level must be a mapping of sections")
+    return data
+
+
+def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def _load_tree(path: Path, seen: tuple[Path, ...] = ()) -> dict[str, Any]:
+    path = path.resolve()
+    if path in seen:
+        raise ConfigError(f"{path}: 'extends' cycle: {' -> '.join(map(str, seen + (path,)))}")
+    data = _read_yaml(path)
+    parent = data.pop("extends", None)
+    if parent is None:
+        return data
+    if not isinstance(parent, str):
+        raise ConfigError(f"{path}: extends: must be a file name")
+    return _merge(_load_tree(path.parent / parent, seen + (path,)), data)
+
+
+def parse_override(text: str) -> dict[str, Any]:
+    """``"a.b.c=value"`` -> ``{"a": {"b": {"c": value}}}`` with value parsed as a YAML scalar."""
+    key, sep, raw = text.partition("=")
+    if not sep or not key or any(not part for part in key.split(".")):
+        raise ConfigError(f"override {text!r}: expected key.sub=value")
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else None
+    except yaml.YAMLError:
+        raise ConfigError(f"override {text!r}: value is not valid YAML") from None
+    tree: dict[str, Any] = {}
+    node = tree
+    parts = key.split(".")
+    for p in parts[:-1]:
+        node = node.setdefault(p, {})
+    node[parts[-1]] = value
+    return tree
+
+
+def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> Config:
+    """Validate a nested dict into a :class:`Config`; errors name the key and ``source``."""
+    try:
+        return Config.model_validate({**data, "source": None if source == "<dict>" else source})
+    except ValidationError as e:
+        lines = []
+        for err in e.errors():
+            key = ".".join(str(p) for p in err["loc"]) or "<top level>"
+            msg = "unknown key" if err["type"] == "extra_forbidden" else err["msg"]
+            lines.append(f"{source}: {key}: {msg}")
+        raise ConfigError("\n".join(lines)) from None
+
+
+def load_config(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> Config:
+    """Load, merge (``extends``, then overrides) and validate a YAML config file."""
+    path = Path(path)
+    data = _load_tree(path)
+    for o in overrides:
+        data = _merge(data, parse_override(o))
+    if "source" in data:
+        raise ConfigError(f"{path}: source: unknown key")
+    return config_from_dict(data, str(path.resolve()))

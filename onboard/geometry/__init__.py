@@ -1,0 +1,1 @@
+"""Rigid-body geometry, pinhole cameras and stereo rectification (OpenCV camera frame)."""

@@ -1,0 +1,1 @@
+"""Datasets, flight logs and trajectory files: readers yield :class:`~onboard.io.frames.StereoFrame`."""

@@ -1,0 +1,160 @@
+"""``lsg``: the project's command line (simulate, convert, evaluate, main)."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+DEFAULT_SIM_CONFIG = REPO / "configs" / "sim_indoor.yaml"
+
+
+class _Progress:
+    """One self-overwriting line on a terminal, a line every 10 % otherwise."""
+
+    def __init__(self, label: str):
+        self.label, self.t0, self.last_pct = label, time.perf_counter(), -1
+
+    def __call__(self, done: int, total: int, *_):
+        pct = int(100 * done / max(total, 1))
+        el = time.perf_counter() - self.t0
+        msg = f"{self.label}: {done}/{total} ({pct}%) {el:.0f} s, {done / max(el, 1e-9):.1f} frames/s"
+        if sys.stderr.isatty():
+            print("\r" + msg, end="\n" if done == total else "", file=sys.stderr, flush=True)
+        elif pct // 10 != self.last_pct // 10 or done == total:
+            print(msg, file=sys.stderr, flush=True)
+        self.last_pct = pct
+
+
+def _cmd_simulate(a) -> int:
+    from onboard.config import load_config
+    from tools.sim.simulator import record_simulation
+
+    cfg = load_config(a.config, a.overrides)
+    out = Path(a.output)
+    summary = record_simulation(cfg, out, with_depth=not a.no_depth, progress=_Progress("simulate"))
+    print(f"wrote {summary['frames']} frames to {out} ({summary['fps']:.1f} frames/s rendering, "
+          f"world built in {summary['world_build_s']:.1f} s)")
+    return 0
+
+
+def _cmd_convert(a) -> int:
+    from tools.convert import convert
+
+    r = convert(a.src, a.dst, a.to, src_kind=a.src_kind, sequence=a.sequence, color=a.color,
+                image_format=a.image_format, progress=_Progress("convert"))
+    print(f"wrote {r['frames']} frames to {a.dst} ({a.to}); skipped {r['skipped']}")
+    for reason in r["skip_reasons"][:10]:
+        print(f"  skipped: {reason}")
+    return 0
+
+
+def _evaluate(est_path, gt_path, est_format, gt_format, est_times, gt_times, align, out, name):
+    from offboard.evaluation.report import evaluate_trajectory, write_report
+    from onboard.io.trajectory_files import load_trajectory
+
+    est = load_trajectory(est_path, est_format, est_times)
+    gt = load_trajectory(gt_path, gt_format, gt_times)
+    report, assoc = evaluate_trajectory(est, gt, align=align, name=name)
+    paths = write_report(report, assoc, out)
+    return report, paths
+
+
+def _cmd_evaluate(a) -> int:
+    report, paths = _evaluate(a.estimate, a.gt, a.est_format, a.gt_format, a.est_times, a.gt_times,
+                              a.align, a.out, a.name or Path(a.estimate).name)
+    print(paths["markdown"].read_text())
+    print(f"report: {paths['json']}, {paths['markdown']}; plot: {paths['plot']}")
+    return 0
+
+
+def _cmd_main(a) -> int:
+    """Today's main job: the simulated flight through the data tooling, end to end (no SLAM yet)."""
+    from onboard.config import load_config
+    from onboard.io.mcap_log import read_ground_truth
+    from onboard.io.trajectory_files import write_tum
+    from tools.convert import convert
+    from tools.sim.simulator import record_simulation
+
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    cfg = load_config(a.config, a.overrides)
+    log = out / "flight.mcap"
+    print(f"[1/4] rendering the simulated flight ({cfg.source}) -> {log}")
+    s = record_simulation(cfg, log, progress=_Progress("simulate"))
+    print(f"      {s['frames']} frames, {s['fps']:.1f} frames/s")
+    print(f"[2/4] converting the log to a KITTI folder -> {out / 'kitti'}")
+    convert(log, out / "kitti", "kitti", progress=_Progress("convert"))
+    print(f"[3/4] converting the KITTI folder back to MCAP -> {out / 'roundtrip.mcap'}")
+    convert(out / "kitti", out / "roundtrip.mcap", "mcap", progress=_Progress("convert"))
+    stamps, poses = read_ground_truth(out / "roundtrip.mcap")
+    write_tum(out / "roundtrip_gt.tum", stamps, poses)
+    print("[4/4] evaluating the round-tripped ground truth against the original")
+    report, paths = _evaluate(out / "roundtrip_gt.tum", log, "tum", "mcap", None, None, "se3",
+                              out / "report", "ground truth after MCAP -> KITTI -> MCAP")
+    print(f"ATE RMSE {report['ate_m']['rmse']:.2e} m over {report['poses']['matched']} poses "
+          f"(the SLAM estimator joins this job with the onboard runtime)")
+    print(f"report: {paths['markdown']}; plot: {paths['plot']}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="lsg", description="LSG-SLAM tools")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("simulate", help="render a simulated stereo flight into an MCAP log")
+    s.add_argument("--config", default=str(DEFAULT_SIM_CONFIG), help="simulator config (default: %(default)s)")
+    s.add_argument("-o", "--output", default="runs/sim/flight.mcap")
+    s.add_argument("--no-depth", action="store_true", help="do not record ground-truth depth")
+    s.add_argument("overrides", nargs="*", metavar="key.sub=value")
+    s.set_defaults(func=_cmd_simulate)
+
+    c = sub.add_parser("convert", help="convert between MCAP logs, KITTI and EuRoC folders")
+    c.add_argument("src")
+    c.add_argument("dst")
+    c.add_argument("--to", required=True, choices=("mcap", "kitti", "euroc"))
+    c.add_argument("--from", dest="src_kind", default="auto", choices=("auto", "mcap", "kitti", "euroc"))
+    c.add_argument("--sequence", default="00", help="KITTI sequence number")
+    c.add_argument("--color", action="store_true", help="KITTI source: read the color cameras 2/3")
+    c.add_argument("--image-format", default="png", choices=("png", "raw"), help="MCAP target images")
+    c.set_defaults(func=_cmd_convert)
+
+    e = sub.add_parser("evaluate", help="ATE / RPE / KITTI metric of a trajectory, report with plot")
+    e.add_argument("estimate")
+    e.add_argument("--gt", required=True, help="ground truth: TUM, KITTI, EuRoC csv or an .mcap log")
+    e.add_argument("--est-format", default="auto", choices=("auto", "tum", "kitti", "euroc", "mcap"))
+    e.add_argument("--gt-format", default="auto", choices=("auto", "tum", "kitti", "euroc", "mcap"))
+    e.add_argument("--est-times", help="KITTI times.txt for a KITTI-format estimate")
+    e.add_argument("--gt-times", help="KITTI times.txt for a KITTI-format ground truth")
+    e.add_argument("--align", default="se3", choices=("se3", "sim3", "none"))
+    e.add_argument("--out", default="runs/eval")
+    e.add_argument("--name")
+    e.set_defaults(func=_cmd_evaluate)
+
+    m = sub.add_parser("main", help="the main job (see README)")
+    m.add_argument("--config", default=str(DEFAULT_SIM_CONFIG))
+    m.add_argument("--out", default="runs/main")
+    m.add_argument("overrides", nargs="*", metavar="key.sub=value")
+    m.set_defaults(func=_cmd_main)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    from onboard.config import ConfigError
+    from onboard.io.errors import DatasetError
+
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (ConfigError, DatasetError, ValueError) as e:
+        print(f"lsg {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"lsg {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
