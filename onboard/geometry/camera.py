@@ -70,7 +70,7 @@ def undistort_points(uv_distorted: np.ndarray, K: np.ndarray, dist_coeffs: np.nd
     uv = np.asarray(uv_distorted, dtype=np.float64).reshape(-1, 1, 2)
     K = np.asarray(K, dtype=np.float64)
     criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)
-    out = cv2.undistortPointsIter(uv, K, np.asarray(dist_coeffs, np.float64), None, K, criteria)
+    out = cv2.undistortPoints(uv, K, np.asarray(dist_coeffs, np.float64), None, K, criteria=criteria)
     return out.reshape(-1, 2)
 
 

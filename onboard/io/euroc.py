@@ -116,11 +116,11 @@ class EurocReader(StereoSequence):
 
 
 def _sensor_yaml(intr: PinholeIntrinsics, T_BS: np.ndarray, rate_hz: float) -> str:
-    data = ", ".join(f"{x:.12g}" for x in T_BS.ravel())
+    data = ", ".join(f"{float(x)!r}" for x in T_BS.ravel())
     return ("%YAML:1.0\nsensor_type: camera\ncomment: rectified by lsg-slam\n"
             f"T_BS:\n  cols: 4\n  rows: 4\n  data: [{data}]\nrate_hz: {rate_hz:g}\n"
             f"resolution: [{intr.width}, {intr.height}]\ncamera_model: pinhole\n"
-            f"intrinsics: [{intr.fx:.12g}, {intr.fy:.12g}, {intr.cx:.12g}, {intr.cy:.12g}]\n"
+            f"intrinsics: [{float(intr.fx)!r}, {float(intr.fy)!r}, {float(intr.cx)!r}, {float(intr.cy)!r}]\n"
             "distortion_model: radial-tangential\ndistortion_coefficients: [0.0, 0.0, 0.0, 0.0]\n")
 
 
