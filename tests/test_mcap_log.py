@@ -37,7 +37,7 @@ def test_round_trip(tmp_path, image_format, color):
         assert a.stamp_ns == b.stamp_ns
         np.testing.assert_array_equal(a.left, b.left)
         np.testing.assert_array_equal(a.right, b.right)
-        np.testing.assert_array_equal(a.depth, b.depth)
+        np.testing.assert_allclose(a.depth, b.depth, atol=0.0005)  # millimeters
         np.testing.assert_allclose(a.T_world_cam, b.T_world_cam, atol=1e-12)
     stamps, poses = read_ground_truth(tmp_path / "a.mcap")
     np.testing.assert_array_equal(stamps, [f.stamp_ns for f in frames])

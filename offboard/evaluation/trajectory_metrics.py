@@ -40,9 +40,13 @@ def associate_and_align(est: tuple[np.ndarray, np.ndarray], gt: tuple[np.ndarray
     """Match stamps (within ``max_diff_s``) and align the estimate: SE(3), Sim(3) (Umeyama) or none."""
     if align not in ALIGNMENTS:
         raise ValueError(f"align must be one of {ALIGNMENTS}, got {align!r}")
-    traj_gt, traj_est = sync.associate_trajectories(to_evo(*gt), to_evo(*est), max_diff=max_diff_s)
-    if traj_est.num_poses < 3:
-        raise ValueError(f"only {traj_est.num_poses} estimated poses match ground-truth stamps "
+    try:
+        traj_gt, traj_est = sync.associate_trajectories(to_evo(*gt), to_evo(*est), max_diff=max_diff_s)
+        matched = traj_est.num_poses
+    except sync.SyncException:
+        matched = 0
+    if matched < 3:
+        raise ValueError(f"only {matched} estimated poses match ground-truth stamps "
                          f"(within {max_diff_s} s): check that both files use the same clock")
     aligned = copy.deepcopy(traj_est)
     scale, T = 1.0, np.eye(4)
@@ -102,7 +106,7 @@ def kitti_odometry_error(gt_poses: np.ndarray, est_poses: np.ndarray, step: int 
     inv_gt, inv_est = inverse(gt_poses), inverse(est_poses)
     for first in range(0, len(gt_poses), step):
         for L in lengths_m:
-            last = int(np.searchsorted(dist, dist[first] + L))
+            last = int(np.searchsorted(dist, dist[first] + L, side="right"))  # devkit: first beyond L
             if last >= len(gt_poses):
                 continue
             d_gt = inv_gt[first] @ gt_poses[last]

@@ -7,7 +7,7 @@ Channels (all ``log_time`` = the frame's ``stamp_ns``):
 | ``/camera/left/image``, ``/camera/right/image`` | foxglove.CompressedImage (png) or foxglove.RawImage (mono8 / rgb8) | rectified images |
 | ``/camera/left/calibration``, ``/camera/right/calibration`` | foxglove.CameraCalibration | rectified intrinsics; the right P carries Tx = -fx * baseline |
 | ``/ground_truth/pose`` | foxglove.PoseInFrame (frame ``world``) | T_world_cam of the left camera |
-| ``/ground_truth/depth`` | foxglove.RawImage (32FC1) | z-depth of the left image, meters, 0 = invalid |
+| ``/ground_truth/depth`` | foxglove.RawImage (16UC1) | z-depth of the left image in millimeters (the ROS / Foxglove depth convention), 0 = invalid or beyond 65.5 m |
 
 Foxglove opens such a file as it is. Writers write to ``<name>.partial`` and rename on close, so
 an interrupted recording never leaves a file that looks complete; readers reject a file that lacks
@@ -31,7 +31,7 @@ from mcap_protobuf.writer import Writer
 
 from ..geometry.camera import PinholeIntrinsics, StereoCalibration
 from ..geometry.se3 import make_pose, quat_to_rot, rot_to_quat
-from .errors import DatasetError
+from .errors import DatasetError, log
 from .frames import StereoFrame, StereoSequence
 from .images import decode_image, encode_png, image_channels
 
@@ -40,6 +40,7 @@ LEFT_CALIB, RIGHT_CALIB = "/camera/left/calibration", "/camera/right/calibration
 GT_POSE, GT_DEPTH = "/ground_truth/pose", "/ground_truth/depth"
 FORMAT_NAME, FORMAT_VERSION = "lsg-slam.stereo-log", "1"
 _MAGIC = b"\x89MCAP0\r\n"
+MAX_DEPTH_MM = 65535
 _SCHEMAS = {cls.DESCRIPTOR.full_name: cls for cls in (CameraCalibration, CompressedImage, PoseInFrame, RawImage)}
 
 
@@ -114,9 +115,10 @@ class McapLogWriter:
             msg.pose.orientation.y, msg.pose.orientation.z = y, z
             self._writer.write_message(GT_POSE, msg, s, s)
         if frame.depth is not None:
-            d = np.ascontiguousarray(frame.depth, dtype="<f4")
-            msg = RawImage(frame_id="camera_left", width=d.shape[1], height=d.shape[0], encoding="32FC1",
-                           step=d.shape[1] * 4, data=d.tobytes())
+            mm = np.round(np.asarray(frame.depth, dtype=np.float64) * 1000.0)
+            d = np.where((mm > 0) & (mm <= MAX_DEPTH_MM), mm, 0).astype("<u2")
+            msg = RawImage(frame_id="camera_left", width=d.shape[1], height=d.shape[0], encoding="16UC1",
+                           step=d.shape[1] * 2, data=d.tobytes())
             _stamp(msg, s)
             self._writer.write_message(GT_DEPTH, msg, s, s)
         self.frames += 1
@@ -284,8 +286,13 @@ class McapLogReader(StereoSequence):
         depth = None
         if GT_DEPTH in msgs:
             d = msgs[GT_DEPTH]
-            if d.encoding == "32FC1" and len(d.data) == d.width * d.height * 4:
+            if d.encoding == "16UC1" and len(d.data) == d.width * d.height * 2:
+                depth = np.frombuffer(d.data, "<u2").reshape(d.height, d.width).astype(np.float32) / 1000.0
+            elif d.encoding == "32FC1" and len(d.data) == d.width * d.height * 4:
                 depth = np.frombuffer(d.data, "<f4").reshape(d.height, d.width).copy()
+            else:
+                log.warning("%s: ground-truth depth %dx%d %r with %d bytes ignored", where, d.width, d.height,
+                            d.encoding, len(d.data))
         return StereoFrame(index, stamp, left, right, self.calibration, T, depth)
 
 

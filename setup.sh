@@ -1,0 +1,21 @@
+#!/usr/bin/env bash
+# Sets up the project in ./.venv: Python dependencies (the CPU build of torch, pinned), the
+# project itself (editable), and the build outputs (ONNX models, once the project has them).
+#   ./setup.sh          ground station / workstation set-up (onboard + offboard + tools)
+#   ./setup.sh --dev    the same plus the test tools
+set -euo pipefail
+cd "$(dirname "$0")"
+PYTHON=${PYTHON:-python3}
+extras="offboard,tools"
+[ "${1:-}" = "--dev" ] && extras="$extras,dev"
+
+[ -x .venv/bin/python ] || "$PYTHON" -m venv .venv
+.venv/bin/python -m pip install -q --upgrade pip
+# The CPU build of torch first: an unpinned torch would pull a multi-GB CUDA build.
+if ! .venv/bin/python -c "import torch" 2>/dev/null; then
+  echo "setup: installing torch==2.13.0 (CPU build)"
+  .venv/bin/python -m pip install -q torch==2.13.0
+fi
+echo "setup: installing lsg-slam[$extras]"
+.venv/bin/python -m pip install -q -e ".[$extras]"
+echo "setup: done (.venv/bin/lsg --help)"

@@ -1,0 +1,43 @@
+import json
+
+import numpy as np
+
+from onboard.geometry.se3 import make_pose
+from onboard.io.trajectory_files import write_tum
+from tools.cli import main
+
+
+def test_evaluate_writes_report_and_plot(tmp_path, capsys):
+    n = 1200
+    stamps = np.arange(n, dtype=np.int64) * 100_000_000
+    gt = np.array([make_pose(t=[i * 0.5, np.sin(i / 100) * 20, 0]) for i in range(n)])
+    est = gt.copy()
+    est[:, 0, 3] *= 1.02
+    write_tum(tmp_path / "gt.tum", stamps, gt)
+    write_tum(tmp_path / "est.tum", stamps, est)
+    assert main(["evaluate", str(tmp_path / "est.tum"), "--gt", str(tmp_path / "gt.tum"),
+                 "--out", str(tmp_path / "rep")]) == 0
+    rep = json.loads((tmp_path / "rep" / "report.json").read_text())
+    assert rep["poses"]["matched"] == n and rep["ate_m"]["rmse"] > 0.5
+    assert 1.0 < rep["kitti"]["translation_pct"] < 2.5
+    assert (tmp_path / "rep" / "trajectory.png").stat().st_size > 10_000
+    assert "ATE RMSE" in (tmp_path / "rep" / "report.md").read_text()
+    assert "ATE RMSE" in capsys.readouterr().out
+
+
+def test_errors_are_one_clear_line(tmp_path, capsys):
+    (tmp_path / "bad.tum").write_text("0 0 0 0 0 0 0 1\n0.1 0 0 0 x 0 0 1\n")
+    assert main(["evaluate", str(tmp_path / "bad.tum"), "--gt", str(tmp_path / "bad.tum")]) == 2
+    err = capsys.readouterr().err
+    assert f"{tmp_path / 'bad.tum'}:2: not a number" in err and "Traceback" not in err
+    assert main(["simulate", "--config", str(tmp_path / "missing.yaml")]) == 2
+    assert "cannot read config file" in capsys.readouterr().err
+
+
+def test_simulate_command(tmp_path):
+    out = tmp_path / "f.mcap"
+    assert main(["simulate", "-o", str(out), "rig.width=96", "rig.height=64", "rig.cx=47.5", "rig.cy=31.5",
+                 "rig.fx=60.0", "rig.fy=60.0", "sim.trajectory.num_frames=3"]) == 0
+    from onboard.io.mcap_log import McapLogReader
+
+    assert len(McapLogReader(out)) == 3

@@ -1,0 +1,1 @@
+"""Benchmarks: each prints a table; run with ``python -m tools.bench.<name>``."""
