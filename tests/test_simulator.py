@@ -96,3 +96,35 @@ def test_recorded_log_reads_back(indoor_log, indoor_cfg):
     np.testing.assert_array_equal(frames[4].left, sim.frame(4).left)
     np.testing.assert_allclose(frames[4].T_world_cam, sim.poses[4], atol=1e-12)
     assert frames[4].depth is not None and frames[4].depth.min() > 0  # a room: no sky
+
+
+def test_motion_blur_and_exposure_effects():
+    base = small_sim_config("sim_urban", 4, ("sim.trajectory.start_s=20.0", "sim.sensor.noise_sigma=0.0"))
+    blurred = small_sim_config("sim_urban", 4, ("sim.trajectory.start_s=20.0", "sim.sensor.noise_sigma=0.0",
+                                                 "sim.sensor.motion_blur_samples=4", "sim.sensor.exposure_time_s=0.08"))
+    a, b = StereoSimulator(base).frame(2), StereoSimulator(blurred).frame(2)
+    sharp = lambda img: np.abs(np.diff(img.astype(np.float32).mean(axis=2), axis=1)).mean()  # noqa: E731
+    assert sharp(b.left) < 0.9 * sharp(a.left)  # the car moves ~1 m in 80 ms: visibly blurred
+    np.testing.assert_array_equal(a.depth, b.depth)  # ground truth stays at the frame's stamp
+    bright = small_sim_config("sim_urban", 40, ("sim.trajectory.start_s=20.0", "sim.sensor.noise_sigma=0.0",
+                                                 "sim.sensor.exposure_variation=0.3"))
+    sim = StereoSimulator(bright)
+    means = [sim.frame(i).left.mean() for i in (0, 10, 20, 30)]
+    assert np.ptp(means) > 5.0
+
+
+def test_trajectory_from_a_tum_file(tmp_path):
+    from onboard.io.trajectory_files import write_tum
+    from tools.sim.trajectories import look_rotation
+    from onboard.geometry.se3 import make_pose
+
+    stamps = np.arange(50, dtype=np.int64) * 200_000_000
+    poses = np.array([make_pose(look_rotation([1.0, 0.0, 0.0]), [0.2 * i, 0.0, 1.5]) for i in range(50)])
+    write_tum(tmp_path / "t.tum", stamps, poses)
+    cfg = small_sim_config("sim_indoor", 30, (f"sim.trajectory.path={tmp_path / 't.tum'}", "sim.trajectory.format=tum",
+                                              "sim.trajectory.T_traj_cam=null"))
+    s, p, _ = simulated_trajectory(cfg)
+    assert len(s) == 30 and np.all(np.diff(s) == 50_000_000)  # resampled to the rig's 20 Hz
+    np.testing.assert_allclose(p[:, 0, 3], 0.05 * np.arange(30), atol=1e-9)
+    f = StereoSimulator(cfg).frame(5)
+    assert f.depth.min() > 0

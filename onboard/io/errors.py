@@ -33,3 +33,11 @@ class SkipLog:
 
     def __repr__(self) -> str:
         return f"SkipLog(count={self.count})"
+
+
+def read_text_file(path: str | Path) -> str:
+    """A text file's content; a missing or unreadable file raises DatasetError naming it."""
+    try:
+        return Path(path).read_text()
+    except (OSError, UnicodeDecodeError) as e:
+        raise DatasetError(path, f"cannot read: {getattr(e, 'strerror', None) or e}") from None

@@ -13,7 +13,7 @@ import yaml
 from ..geometry.camera import PinholeIntrinsics
 from ..geometry.rectify import RawCamera, StereoRectifier
 from ..geometry.se3 import interpolate_poses, is_rigid
-from .errors import DatasetError
+from .errors import DatasetError, read_text_file
 from .frames import StereoFrame, StereoSequence
 from .images import read_image, write_image
 from .trajectory_files import read_euroc_groundtruth, write_euroc_groundtruth
@@ -21,10 +21,7 @@ from .trajectory_files import read_euroc_groundtruth, write_euroc_groundtruth
 
 def read_euroc_sensor(path: Path) -> tuple[RawCamera, np.ndarray]:
     """cam*/sensor.yaml -> (RawCamera, T_BS (4, 4) pose of the camera in the body frame)."""
-    try:
-        text = path.read_text()
-    except OSError as e:
-        raise DatasetError(path, f"cannot read: {e.strerror}") from None
+    text = read_text_file(path)
     # The files start with OpenCV's '%YAML:1.0' directive, which is not valid YAML 1.1.
     text = "\n".join("" if ln.startswith("%YAML") else ln for ln in text.splitlines())
     try:
@@ -45,10 +42,7 @@ def read_euroc_sensor(path: Path) -> tuple[RawCamera, np.ndarray]:
 
 def _read_image_list(path: Path) -> dict[int, tuple[str, int]]:
     """data.csv -> {stamp_ns: (file name, line number)}; malformed rows raise DatasetError."""
-    try:
-        text = path.read_text()
-    except OSError as e:
-        raise DatasetError(path, f"cannot read: {e.strerror}") from None
+    text = read_text_file(path)
     out = {}
     for no, line in enumerate(text.splitlines(), start=1):
         s = line.strip()

@@ -9,7 +9,7 @@ import numpy as np
 
 from ..geometry.camera import PinholeIntrinsics, StereoCalibration
 from ..geometry.se3 import make_pose
-from .errors import DatasetError
+from .errors import DatasetError, read_text_file
 from .frames import StereoFrame, StereoSequence
 from .images import read_image, write_image
 from .trajectory_files import read_kitti_poses, read_kitti_times, write_kitti_poses, write_kitti_times
@@ -17,10 +17,7 @@ from .trajectory_files import read_kitti_poses, read_kitti_times, write_kitti_po
 
 def read_kitti_calib(path: Path) -> dict[str, np.ndarray]:
     """calib.txt -> {"P0": (3, 4), ...}; a malformed line raises DatasetError naming the line."""
-    try:
-        text = path.read_text()
-    except OSError as e:
-        raise DatasetError(path, f"cannot read calibration: {e.strerror}") from None
+    text = read_text_file(path)
     out = {}
     for no, line in enumerate(text.splitlines(), start=1):
         if not line.strip():

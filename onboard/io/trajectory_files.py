@@ -8,15 +8,12 @@ from pathlib import Path
 import numpy as np
 
 from ..geometry.se3 import make_pose, orthonormalize, quat_to_rot, rot_to_quat
-from .errors import DatasetError
+from .errors import DatasetError, read_text_file
 
 
 def _rows(path: Path, n_min: int, sep: str | None) -> list[tuple[int, list[float], list[str]]]:
     """(line number, floats, raw fields) of the non-comment rows of a text table; DatasetError on bad rows."""
-    try:
-        text = Path(path).read_text()
-    except OSError as e:
-        raise DatasetError(path, f"cannot read: {e.strerror}") from None
+    text = read_text_file(path)
     rows = []
     for no, line in enumerate(text.splitlines(), start=1):
         s = line.strip()
