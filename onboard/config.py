@@ -68,11 +68,17 @@ class RigConfig(_Section):
 
 
 class StereoConfig(_Section):
-    """Dense stereo depth."""
+    """Dense stereo depth (see onboard/depth)."""
 
+    backend: Literal["sgbm", "onnx"] = "sgbm"
+    onnx_model: Optional[str] = Field(default=None, description="stereo network for the onnx backend")
     max_depth_m: float = Field(default=30.0, gt=0, description="depths beyond are invalid (paper: 30 m)")
     num_disparities: int = Field(default=128, gt=0, multiple_of=16)
     block_size: int = Field(default=5, ge=1)
+    uniqueness_ratio: int = Field(default=10, ge=0, le=100, description="SGBM: best cost margin, percent")
+    lr_max_diff: int = Field(default=1, ge=0, description="left-right consistency tolerance, pixels")
+    speckle_window: int = Field(default=100, ge=0, description="speckle filter: largest blob removed, pixels")
+    speckle_range: int = Field(default=2, ge=0, description="speckle filter: disparity variation in a blob")
 
     @field_validator("block_size")
     @classmethod
@@ -80,6 +86,12 @@ class StereoConfig(_Section):
         if v % 2 == 0:
             raise ValueError("must be odd")
         return v
+
+    @model_validator(mode="after")
+    def _onnx_needs_model(self) -> "StereoConfig":
+        if self.backend == "onnx" and not self.onnx_model:
+            raise ValueError("backend 'onnx' needs 'onnx_model' (path of the exported stereo network)")
+        return self
 
 
 class FeatureConfig(_Section):
