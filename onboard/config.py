@@ -98,6 +98,17 @@ class FeatureConfig(_Section):
     max_keypoints: int = Field(default=512, gt=0, description="paper: 512")
 
 
+class PriorPoseConfig(_Section):
+    """Prior pose of a frame against its keyframe: PnP + RANSAC, GICP when inliers are few."""
+
+    reprojection_px: float = Field(default=2.0, gt=0, description="RANSAC inlier threshold")
+    ransac_iterations: int = Field(default=200, gt=0)
+    min_inliers: int = Field(default=30, ge=6, description="fewer PnP inliers -> GICP of the depth clouds")
+    gicp_downsample_m: float = Field(default=0.1, gt=0, description="voxel size of the GICP clouds")
+    gicp_max_correspondence_m: float = Field(default=0.5, gt=0)
+    gicp_pixel_stride: int = Field(default=4, gt=0, description="depth pixels taken every N rows/columns")
+
+
 class TrackingConfig(_Section):
     """Gaussian-splatting tracking: Adam on the current pose, L = L_render + alpha * L_warp."""
 
@@ -172,6 +183,7 @@ class Config(_Section):
     rig: RigConfig
     stereo: StereoConfig = StereoConfig()
     features: FeatureConfig = FeatureConfig()
+    prior_pose: PriorPoseConfig = PriorPoseConfig()
     tracking: TrackingConfig = TrackingConfig()
     mapping: MappingConfig = MappingConfig()
     submap: SubmapConfig = SubmapConfig()

@@ -1,0 +1,1 @@
+"""Onboard front end: features, prior pose, stereo odometry."""
