@@ -1,0 +1,61 @@
+"""Front-end stage timings on simulator frames at 640x480 (2 threads): KLT tracking with the
+forward-backward check, PnP + RANSAC, GICP of stereo depth clouds, SGBM depth.
+
+    python -m tools.bench.frontend
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from onboard.config import load_config
+from onboard.depth import SgbmStereo
+from onboard.frontend.klt import KltTracker
+from onboard.frontend.prior_pose import register_depth, solve_pnp
+from tools.sim.simulator import StereoSimulator
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def _timed(fn, repeats=20):
+    fn()
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(1e3 * (time.perf_counter() - t0))
+    return float(np.median(ts)), float(np.percentile(ts, 90))
+
+
+def main() -> None:
+    cv2.setNumThreads(2)
+    cfg = load_config(REPO / "configs" / "sim_indoor.yaml", ["sim.trajectory.start_s=12.0", "sim.trajectory.num_frames=10"])
+    sim = StereoSimulator(cfg)
+    f0, f1 = sim.frame(0), sim.frame(2)
+    intr = f0.calibration.intrinsics
+    stereo = SgbmStereo(cfg.stereo, f0.calibration)
+    d0, d1 = stereo.compute(f0.left, f0.right).depth, stereo.compute(f1.left, f1.right).depth
+    corners = cv2.goodFeaturesToTrack(f0.left, cfg.features.max_keypoints, 0.01, 8).reshape(-1, 2)
+    klt = KltTracker()
+    tracks = klt.track(f0.left, corners, f1.left)
+    ij = np.round(corners).astype(int)
+    z = d0[ij[:, 1], ij[:, 0]]
+    use = tracks.ok & (z > 0)
+    pts, uv = intr.unproject(corners[use], z[use]), tracks.uv[use]
+    rows = [
+        (f"SGBM depth ({cfg.stereo.num_disparities} disparities)", _timed(lambda: stereo.compute(f1.left, f1.right))),
+        (f"KLT, {len(corners)} points, forward-backward", _timed(lambda: klt.track(f0.left, corners, f1.left))),
+        (f"PnP RANSAC + refine, {use.sum()} points", _timed(lambda: solve_pnp(pts, uv, intr, cfg.prior_pose))),
+        ("GICP of the two depth clouds", _timed(lambda: register_depth(d0, d1, intr, np.eye(4), cfg.prior_pose))),
+    ]
+    print("| stage (640x480, 2 threads) | median ms | p90 ms |")
+    print("|---|---|---|")
+    for name, (med, p90) in rows:
+        print(f"| {name} | {med:.1f} | {p90:.1f} |")
+
+
+if __name__ == "__main__":
+    main()
