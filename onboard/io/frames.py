@@ -49,12 +49,3 @@ class StereoSequence(abc.ABC):
     @abc.abstractmethod
     def __iter__(self) -> Iterator[StereoFrame]:
         """Frames in increasing stamp order."""
-
-    def ground_truth(self) -> tuple[np.ndarray, np.ndarray]:
-        """(stamps_ns (N,), T_world_cam (N, 4, 4)) over the frames that have ground truth."""
-        stamps, poses = [], []
-        for f in self:
-            if f.T_world_cam is not None:
-                stamps.append(f.stamp_ns)
-                poses.append(f.T_world_cam)
-        return np.array(stamps, dtype=np.int64), np.array(poses).reshape(-1, 4, 4)
