@@ -134,6 +134,26 @@ class LoopConfig(_Section):
     top_k: int = Field(default=5, gt=0)
 
 
+class ZenohConfig(_Section):
+    """Zenoh session of the onboard process and its tools. Multicast scouting is off by default:
+    peers are named by ``connect`` / ``listen`` endpoints (e.g. ``tcp/127.0.0.1:7447``). ``tls``
+    is passed through to Zenoh's ``transport/link/tls`` settings for real deployments."""
+
+    prefix: str = Field(default="drone", min_length=1, description="vehicle key prefix")
+    mode: Literal["peer", "client"] = "peer"
+    connect: list[str] = Field(default_factory=list)
+    listen: list[str] = Field(default_factory=list)
+    scouting: bool = False
+    tls: Optional[dict[str, Any]] = None
+
+    @field_validator("prefix")
+    @classmethod
+    def _key(cls, v: str) -> str:
+        if any(ch in v for ch in "*$?#") or v.startswith("/") or v.endswith("/"):
+            raise ValueError("must be a plain key expression (no wildcards, no leading or trailing '/')")
+        return v
+
+
 class TrajectorySourceConfig(_Section):
     """Where the simulated flight goes: a trajectory file, or a procedural path."""
 
@@ -188,6 +208,7 @@ class Config(_Section):
     mapping: MappingConfig = MappingConfig()
     submap: SubmapConfig = SubmapConfig()
     loop: LoopConfig = LoopConfig()
+    zenoh: ZenohConfig = ZenohConfig()
     sim: Optional[SimConfig] = None
     source: Optional[str] = None
 

@@ -51,6 +51,16 @@ def _cmd_convert(a) -> int:
     return 0
 
 
+def _cmd_replay(a) -> int:
+    from onboard.config import ZenohConfig
+    from tools.replay import replay
+
+    zcfg = ZenohConfig(prefix=a.prefix, mode=a.mode, connect=a.connect, listen=a.listen)
+    r = replay(a.src, zcfg, rate=a.rate, encoding=a.encoding, progress=_Progress("replay"))
+    print(f"published {r['sent']} frames on {a.prefix}/camera/stereo in {r['seconds']:.1f} s; skipped {r['skipped']}")
+    return 0
+
+
 def _evaluate(est_path, gt_path, est_format, gt_format, est_times, gt_times, align, out, name):
     from offboard.evaluation.report import evaluate_trajectory, write_report
     from onboard.io.trajectory_files import load_trajectory
@@ -120,6 +130,16 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--color", action="store_true", help="KITTI source: read the color cameras 2/3")
     c.add_argument("--image-format", default="png", choices=("png", "raw"), help="MCAP target images")
     c.set_defaults(func=_cmd_convert)
+
+    r = sub.add_parser("replay", help="publish a recorded flight as stereo frames on Zenoh")
+    r.add_argument("src", help="an .mcap log, a KITTI or a EuRoC folder")
+    r.add_argument("--rate", type=float, default=1.0, help="1 = real time, 0 = as fast as possible")
+    r.add_argument("--prefix", default="drone")
+    r.add_argument("--mode", default="peer", choices=("peer", "client"))
+    r.add_argument("--connect", action="append", default=[], help="Zenoh endpoint, e.g. tcp/127.0.0.1:7447")
+    r.add_argument("--listen", action="append", default=[])
+    r.add_argument("--encoding", default="raw", choices=("raw", "png"))
+    r.set_defaults(func=_cmd_replay)
 
     e = sub.add_parser("evaluate", help="ATE / RPE / KITTI metric of a trajectory, report with plot")
     e.add_argument("estimate")

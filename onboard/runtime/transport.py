@@ -1,0 +1,36 @@
+"""Zenoh sessions and key expressions of the onboard system."""
+from __future__ import annotations
+
+import json
+
+import zenoh
+
+from ..config import ZenohConfig
+
+
+def keys(prefix: str) -> dict[str, str]:
+    """The key expressions under a vehicle prefix."""
+    return {"stereo": f"{prefix}/camera/stereo", "pose": f"{prefix}/slam/pose", "status": f"{prefix}/slam/status"}
+
+
+def zenoh_config(cfg: ZenohConfig) -> zenoh.Config:
+    """The project's Zenoh settings as a zenoh.Config."""
+    c = zenoh.Config()
+    c.insert_json5("mode", json.dumps(cfg.mode))
+    c.insert_json5("scouting/multicast/enabled", json.dumps(cfg.scouting))
+    if cfg.connect:
+        c.insert_json5("connect/endpoints", json.dumps(cfg.connect))
+    if cfg.listen:
+        c.insert_json5("listen/endpoints", json.dumps(cfg.listen))
+    if cfg.tls:
+        c.insert_json5("transport/link/tls", json.dumps(cfg.tls))
+    return c
+
+
+def open_session(cfg: ZenohConfig) -> zenoh.Session:
+    """Open a Zenoh session; a bad endpoint or setting raises ValueError naming it."""
+    try:
+        return zenoh.open(zenoh_config(cfg))
+    except Exception as e:  # zenoh raises its own ZError for bad endpoints
+        raise ValueError(f"cannot open Zenoh session (mode {cfg.mode}, connect {cfg.connect}, "
+                         f"listen {cfg.listen}): {e}") from None

@@ -1,0 +1,47 @@
+"""Replay a recorded flight (MCAP log, KITTI or EuRoC folder) as stereo frames on Zenoh.
+
+``rate`` 1.0 keeps the recording's timing, 2.0 plays twice as fast, 0 publishes as fast as Zenoh
+accepts (the publisher blocks under congestion rather than dropping, so a slow subscriber on a
+reliable link paces it).
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Callable, Optional
+
+import zenoh
+
+from onboard.config import ZenohConfig
+from onboard.io.sequences import open_sequence
+from onboard.runtime.messages import FrameMessage, encode_frame
+from onboard.runtime.transport import keys, open_session
+
+
+def replay(src: str | Path, zcfg: ZenohConfig, rate: float = 1.0, encoding: str = "raw",
+           session: Optional[zenoh.Session] = None,
+           progress: Optional[Callable[[int, int], None]] = None) -> dict:
+    """Publish every frame of ``src`` on ``<prefix>/camera/stereo``; returns counts and timing."""
+    if rate < 0:
+        raise ValueError(f"rate must be >= 0, got {rate}")
+    seq = open_sequence(src)
+    own = session is None
+    session = session or open_session(zcfg)
+    pub = session.declare_publisher(keys(zcfg.prefix)["stereo"], congestion_control=zenoh.CongestionControl.BLOCK)
+    sent, t_wall0, t_log0 = 0, time.perf_counter(), None
+    try:
+        for frame in seq:
+            if rate > 0:
+                t_log0 = frame.stamp_ns if t_log0 is None else t_log0
+                wait = (frame.stamp_ns - t_log0) / 1e9 / rate - (time.perf_counter() - t_wall0)
+                if wait > 0:
+                    time.sleep(wait)
+            pub.put(encode_frame(FrameMessage(frame.stamp_ns, frame.left, frame.right), encoding))
+            sent += 1
+            if progress is not None:
+                progress(sent, len(seq))
+    finally:
+        pub.undeclare()
+        if own:
+            session.close()
+    return {"sent": sent, "skipped": seq.skipped.count, "seconds": time.perf_counter() - t_wall0}
