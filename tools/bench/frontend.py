@@ -5,7 +5,6 @@ forward-backward check, PnP + RANSAC, GICP of stereo depth clouds, SGBM depth.
 """
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
 import cv2
@@ -15,19 +14,10 @@ from onboard.config import load_config
 from onboard.depth import SgbmStereo
 from onboard.frontend.klt import KltTracker
 from onboard.frontend.prior_pose import register_depth, solve_pnp
+from tools.bench.timing import median_p90_ms
 from tools.sim.simulator import StereoSimulator
 
 REPO = Path(__file__).resolve().parents[2]
-
-
-def _timed(fn, repeats=20):
-    fn()
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        ts.append(1e3 * (time.perf_counter() - t0))
-    return float(np.median(ts)), float(np.percentile(ts, 90))
 
 
 def main() -> None:
@@ -46,10 +36,10 @@ def main() -> None:
     use = tracks.ok & (z > 0)
     pts, uv = intr.unproject(corners[use], z[use]), tracks.uv[use]
     rows = [
-        (f"SGBM depth ({cfg.stereo.num_disparities} disparities)", _timed(lambda: stereo.compute(f1.left, f1.right))),
-        (f"KLT, {len(corners)} points, forward-backward", _timed(lambda: klt.track(f0.left, corners, f1.left))),
-        (f"PnP RANSAC + refine, {use.sum()} points", _timed(lambda: solve_pnp(pts, uv, intr, cfg.prior_pose))),
-        ("GICP of the two depth clouds", _timed(lambda: register_depth(d0, d1, intr, np.eye(4), cfg.prior_pose))),
+        (f"SGBM depth ({cfg.stereo.num_disparities} disparities)", median_p90_ms(lambda: stereo.compute(f1.left, f1.right))),
+        (f"KLT, {len(corners)} points, forward-backward", median_p90_ms(lambda: klt.track(f0.left, corners, f1.left))),
+        (f"PnP RANSAC + refine, {use.sum()} points", median_p90_ms(lambda: solve_pnp(pts, uv, intr, cfg.prior_pose))),
+        ("GICP of the two depth clouds", median_p90_ms(lambda: register_depth(d0, d1, intr, np.eye(4), cfg.prior_pose))),
     ]
     print("| stage (640x480, 2 threads) | median ms | p90 ms |")
     print("|---|---|---|")

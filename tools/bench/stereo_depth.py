@@ -7,7 +7,6 @@ Compares the project's SGBM backend (configs' defaults) with plain ``cv2.StereoS
 """
 from __future__ import annotations
 
-import time
 
 import cv2
 import numpy as np
@@ -16,16 +15,7 @@ from onboard.config import StereoConfig
 from onboard.depth import SgbmStereo
 from onboard.geometry.camera import PinholeIntrinsics, StereoCalibration
 from tools.bench.middlebury import load_motorcycle, stereo_errors
-
-
-def _time_ms(fn, repeats: int = 30) -> tuple[float, float]:
-    fn()
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        ts.append(1e3 * (time.perf_counter() - t0))
-    return float(np.median(ts)), float(np.percentile(ts, 90))
+from tools.bench.timing import median_p90_ms
 
 
 def main() -> None:
@@ -53,9 +43,9 @@ def main() -> None:
     print("|---|---|---|---|")
     for nd in (64, 128):
         s = SgbmStereo(StereoConfig(num_disparities=nd), calib6)
-        med, p90 = _time_ms(lambda: s.compute(l6, r6))
+        med, p90 = median_p90_ms(lambda: s.compute(l6, r6))
         print(f"| project SGBM | {nd} | {med:.1f} | {p90:.1f} |")
-    med, p90 = _time_ms(lambda: plain.compute(cv2.cvtColor(l6, cv2.COLOR_RGB2GRAY), cv2.cvtColor(r6, cv2.COLOR_RGB2GRAY)))
+    med, p90 = median_p90_ms(lambda: plain.compute(cv2.cvtColor(l6, cv2.COLOR_RGB2GRAY), cv2.cvtColor(r6, cv2.COLOR_RGB2GRAY)))
     print(f"| plain SGBM | 64 | {med:.1f} | {p90:.1f} |")
 
 
