@@ -15,7 +15,6 @@ def evaluate_trajectory(est: tuple[np.ndarray, np.ndarray], gt: tuple[np.ndarray
     """All trajectory metrics of an estimate against ground truth -> (report dict, association)."""
     assoc = associate_and_align(est, gt, align=align, max_diff_s=max_diff_s)
     gt_poses = np.array(assoc.gt.poses_se3)
-    est_raw = associate_and_align(est, gt, align="none", max_diff_s=max_diff_s)
     report = {
         "name": name,
         "poses": {"estimate": int(len(est[0])), "ground_truth": int(len(gt[0])), "matched": int(len(assoc.stamps_ns))},
@@ -23,7 +22,8 @@ def evaluate_trajectory(est: tuple[np.ndarray, np.ndarray], gt: tuple[np.ndarray
         "alignment": {"kind": align, "scale": assoc.scale, "T_gt_est": assoc.T_gt_est.tolist()},
         "ate_m": ate(assoc),
         "rpe_1_frame": rpe(assoc, 1, "frames"),
-        "kitti": kitti_odometry_error(gt_poses, np.array(est_raw.est.poses_se3)),
+        # The devkit's metric, on the unaligned estimate (relative poses need no alignment).
+        "kitti": kitti_odometry_error(gt_poses, np.array(assoc.est_unaligned.poses_se3)),
     }
     return report, assoc
 

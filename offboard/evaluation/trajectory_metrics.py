@@ -30,6 +30,7 @@ class Associated:
     stamps_ns: np.ndarray
     gt: PoseTrajectory3D
     est: PoseTrajectory3D
+    est_unaligned: PoseTrajectory3D
     alignment: str
     scale: float
     T_gt_est: np.ndarray
@@ -55,7 +56,7 @@ def associate_and_align(est: tuple[np.ndarray, np.ndarray], gt: tuple[np.ndarray
         scale = float(s)
         T[:3, :3], T[:3, 3] = R, t
     stamps = np.round(traj_gt.timestamps * 1e9).astype(np.int64)
-    return Associated(stamps, traj_gt, aligned, align, scale, T)
+    return Associated(stamps, traj_gt, aligned, traj_est, align, scale, T)
 
 
 def _stats(metric) -> dict[str, float]:

@@ -11,6 +11,9 @@ from .raycast import render_view
 from .textures import TextureAtlas
 
 NEAR_M = 0.05
+# Corners of a unit square, bottom four then top four: the 8 corners of a prism's bounding box.
+_CORNER_X = np.array([-1, 1, 1, -1, -1, 1, 1, -1])
+_CORNER_Y = np.array([-1, -1, 1, 1, -1, -1, 1, 1])
 
 
 @dataclass
@@ -97,10 +100,8 @@ class World:
         b = self.boxes
         if len(b) == 0:
             return b, self.box_faces, np.zeros((0, 4))
-        sx = np.array([-1, 1, 1, -1, -1, 1, 1, -1])
-        sy = np.array([-1, -1, 1, 1, -1, -1, 1, 1])
-        lx = sx[None] * b[:, 4:5]
-        ly = sy[None] * b[:, 5:6]
+        lx = _CORNER_X[None] * b[:, 4:5]
+        ly = _CORNER_Y[None] * b[:, 5:6]
         cx = b[:, 0:1] + b[:, 2:3] * lx - b[:, 3:4] * ly
         cy = b[:, 1:2] + b[:, 3:4] * lx + b[:, 2:3] * ly
         cz = np.where(np.arange(8)[None] < 4, b[:, 6:7], b[:, 7:8])
@@ -114,10 +115,8 @@ class World:
         c = self.cylinders
         if len(c) == 0:
             return c, np.zeros((0, 4))
-        sx = np.array([-1, 1, 1, -1, -1, 1, 1, -1])
-        sy = np.array([-1, -1, 1, 1, -1, -1, 1, 1])
-        cx = c[:, 0:1] + sx[None] * c[:, 2:3]
-        cy = c[:, 1:2] + sy[None] * c[:, 2:3]
+        cx = c[:, 0:1] + _CORNER_X[None] * c[:, 2:3]
+        cy = c[:, 1:2] + _CORNER_Y[None] * c[:, 2:3]
         cz = np.where(np.arange(8)[None] < 4, c[:, 3:4], c[:, 4:5])
         keep, rects = self._screen_rects(np.stack([cx, cy, cz], axis=2), T_cam_world, intr)
         return np.ascontiguousarray(c[keep]), np.ascontiguousarray(rects[keep])
