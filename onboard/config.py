@@ -95,7 +95,15 @@ class StereoConfig(_Section):
 
 
 class FeatureConfig(_Section):
-    max_keypoints: int = Field(default=512, gt=0, description="paper: 512")
+    """ALIKED keypoints + LightGlue matching (ONNX models exported at set-up into models/)."""
+
+    max_keypoints: int = Field(default=512, gt=0, description="paper: 512; names the model aliked-n16-k<N>.onnx")
+    min_score: float = Field(default=0.0, ge=0, lt=1,
+                             description="keypoints scoring at most this are dropped (0: keep all K strongest maxima)")
+    lightglue_layers: int = Field(default=3, ge=1, le=9,
+                                  description="LightGlue layers run (of 9); names the model lightglue-aliked-L<N>.onnx")
+    match_threshold: float = Field(default=0.1, gt=0, lt=1, description="LightGlue's filter_threshold")
+    threads: int = Field(default=0, ge=0, description="onnxruntime threads; 0 = min(2, cores)")
 
 
 class PriorPoseConfig(_Section):
@@ -107,6 +115,19 @@ class PriorPoseConfig(_Section):
     gicp_downsample_m: float = Field(default=0.1, gt=0, description="voxel size of the GICP clouds")
     gicp_max_correspondence_m: float = Field(default=0.5, gt=0)
     gicp_pixel_stride: int = Field(default=4, gt=0, description="depth pixels taken every N rows/columns")
+
+
+class OdometryConfig(_Section):
+    """Keyframe-based stereo odometry (onboard/frontend/odometry.py): frame-rate poses."""
+
+    min_tracked: int = Field(default=120, ge=6, description="fewer keyframe points tracked -> new keyframe")
+    min_tracked_ratio: float = Field(default=0.5, gt=0, le=1,
+                                     description="tracked share of the keyframe's points under which a keyframe is made")
+    max_translation_m: float = Field(default=1.0, gt=0, description="distance from the keyframe that makes a keyframe")
+    max_rotation_deg: float = Field(default=10.0, gt=0, description="rotation from the keyframe that makes a keyframe")
+    min_quality: float = Field(default=0.05, ge=0, le=1, description="a prior pose of lower quality is a loss")
+    max_step_m: float = Field(default=3.0, gt=0, description="a jump larger than this between frames is a loss")
+    max_point_depth_m: float = Field(default=30.0, gt=0, description="keyframe points farther away are not used")
 
 
 class TrackingConfig(_Section):
@@ -204,6 +225,7 @@ class Config(_Section):
     stereo: StereoConfig = StereoConfig()
     features: FeatureConfig = FeatureConfig()
     prior_pose: PriorPoseConfig = PriorPoseConfig()
+    odometry: OdometryConfig = OdometryConfig()
     tracking: TrackingConfig = TrackingConfig()
     mapping: MappingConfig = MappingConfig()
     submap: SubmapConfig = SubmapConfig()

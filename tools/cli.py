@@ -1,4 +1,4 @@
-"""``lsg``: the project's command line (simulate, convert, evaluate, main)."""
+"""``lsg``: the project's command line (simulate, convert, replay, evaluate, odometry, main)."""
 from __future__ import annotations
 
 import argparse
@@ -80,6 +80,39 @@ def _cmd_evaluate(a) -> int:
     return 0
 
 
+def _cmd_odometry(a) -> int:
+    from onboard.config import load_config
+    from onboard.io.sequences import open_sequence
+    from tools.run_odometry import format_summary, run_odometry
+
+    cfg = load_config(a.config, a.overrides)
+    if a.sequence == "sim":
+        if cfg.sim is None:
+            raise ValueError(f"{a.config} has no sim: section; give a sequence path or a simulator config")
+        from tools.sim.simulator import StereoSimulator
+
+        sequence = StereoSimulator(cfg)
+        name = f"{Path(a.config).stem} (simulated, {len(sequence)} frames)"
+    else:
+        sequence = open_sequence(a.sequence, a.kind, sequence=a.kitti_sequence, color=cfg.rig.channels == 3)
+        name = Path(a.sequence).name
+    frames = iter(sequence)
+    total = len(sequence) if a.frames is None else min(a.frames, len(sequence))
+    if a.frames is not None:
+        import itertools
+
+        frames = itertools.islice(frames, a.frames)
+    summary = run_odometry(frames, cfg, a.out, total=total, progress=_Progress("odometry"), name=name)
+    print(format_summary(summary))
+    skipped = getattr(sequence, "skipped", None)
+    if skipped is not None and skipped.count:
+        print(f"  skipped {skipped.count} unreadable frames, e.g. {skipped.reasons[0]}")
+    print(f"trajectory: {Path(a.out) / 'trajectory.tum'}, {Path(a.out) / 'trajectory_kitti.txt'}")
+    if "report" in summary:
+        print(f"report: {summary['report']}; plot: {summary['plot']}")
+    return 0
+
+
 def _cmd_main(a) -> int:
     """Today's main job: the simulated flight through the data tooling, end to end (no SLAM yet)."""
     from onboard.config import load_config
@@ -152,6 +185,17 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--out", default="runs/eval")
     e.add_argument("--name")
     e.set_defaults(func=_cmd_evaluate)
+
+    o = sub.add_parser("odometry", help="stereo odometry over a sequence: TUM + KITTI trajectory, report")
+    o.add_argument("sequence", help="a KITTI folder, a EuRoC folder, an .mcap log, or 'sim' (render the "
+                                    "config's simulated flight)")
+    o.add_argument("--config", default=str(DEFAULT_SIM_CONFIG), help="rig + front-end config (default: %(default)s)")
+    o.add_argument("--kind", default="auto", choices=("auto", "mcap", "kitti", "euroc"))
+    o.add_argument("--kitti-sequence", default="00")
+    o.add_argument("--frames", type=int, help="only the first N frames")
+    o.add_argument("--out", default="runs/odometry")
+    o.add_argument("overrides", nargs="*", metavar="key.sub=value")
+    o.set_defaults(func=_cmd_odometry)
 
     m = sub.add_parser("main", help="the main job (see README)")
     m.add_argument("--config", default=str(DEFAULT_SIM_CONFIG))

@@ -1,0 +1,96 @@
+"""Stereo odometry on simulated flights: poses against ground truth, keyframes, loss and recovery."""
+import json
+
+import numpy as np
+import pytest
+
+from onboard.config import load_config
+from onboard.frontend.odometry import StereoOdometry
+from onboard.geometry.se3 import inverse, rotation_angle_deg
+from tools.run_odometry import run_odometry
+from tools.sim.simulator import StereoSimulator
+
+from .conftest import REPO
+
+
+def _indoor(frames: int, *extra: str):
+    """The indoor flight at 320x240 (focal length halved), ``frames`` frames."""
+    return load_config(REPO / "configs" / "sim_indoor.yaml",
+                       ["rig.width=320", "rig.height=240", "rig.cx=159.5", "rig.cy=119.5", "rig.fx=190.0",
+                        "rig.fy=190.0", "stereo.num_disparities=64", "sim.trajectory.start_s=10.0", f"sim.trajectory.num_frames={frames}", *extra])
+
+
+@pytest.fixture(scope="module")
+def indoor_frames():
+    cfg = _indoor(40)
+    return cfg, list(StereoSimulator(cfg))
+
+
+def _relative_error(T_a, T_b):
+    d = inverse(T_a) @ T_b
+    return float(np.linalg.norm(d[:3, 3])), rotation_angle_deg(d[:3, :3])
+
+
+def test_poses_follow_ground_truth_with_keyframes_along_the_way(indoor_frames):
+    cfg, frames = indoor_frames
+    odo = StereoOdometry(cfg, initial_pose=frames[0].T_world_cam)
+    results = [odo.process(f) for f in frames]
+    assert results[0].method == "init" and results[0].is_keyframe
+    assert sum(r.is_keyframe for r in results) >= 2, "the flight moves far enough for a second keyframe"
+    assert {r.method for r in results[1:]} <= {"klt", "keyframe", "gicp"}
+    errors = [_relative_error(f.T_world_cam, r.T_world_cam) for f, r in zip(frames, results)]
+    path = sum(np.linalg.norm(a.T_world_cam[:3, 3] - b.T_world_cam[:3, 3]) for a, b in zip(frames, frames[1:]))
+    assert path > 0.5
+    assert max(t for t, _ in errors) < 0.03 * path + 0.01
+    assert max(r for _, r in errors) < 1.0
+    assert all(r.reset_counter == 0 and 0 < r.quality <= 1 for r in results)
+
+
+def test_a_blank_frame_is_a_loss_that_reinitialises_and_counts(indoor_frames):
+    cfg, frames = indoor_frames
+    odo = StereoOdometry(cfg, initial_pose=frames[0].T_world_cam)
+    for f in frames[:10]:
+        odo.process(f)
+    blank = frames[10]
+    blank = type(blank)(blank.index, blank.stamp_ns, np.zeros_like(blank.left), np.zeros_like(blank.right),
+                        blank.calibration)
+    lost = odo.process(blank)
+    assert lost.method == "lost" and lost.quality == -1 and lost.reset_counter == 1
+    # the constant-velocity guess keeps the pose near the truth across the lost frame
+    assert _relative_error(frames[10].T_world_cam, lost.T_world_cam)[0] < 0.05
+    # tracking resumes from the next frame (the blank keyframe has no points: the next is lost too, then recovered)
+    after = [odo.process(f) for f in frames[11:20]]
+    assert after[-1].method in {"klt", "keyframe"} and after[-1].quality > 0
+    assert after[-1].reset_counter == odo.reset_counter <= 3
+
+
+def test_run_writes_tum_kitti_and_a_report(tmp_path, indoor_frames):
+    cfg, frames = indoor_frames
+    summary = run_odometry(frames[:15], cfg, tmp_path, name="indoor-15")
+    tum = np.loadtxt(tmp_path / "trajectory.tum")
+    kitti = np.loadtxt(tmp_path / "trajectory_kitti.txt")
+    assert tum.shape == (15, 8) and kitti.shape == (15, 12)
+    assert len((tmp_path / "frames.jsonl").read_text().splitlines()) == 15
+    assert json.loads((tmp_path / "summary.json").read_text())["frames"] == 15
+    assert summary["ate_rmse_m"] < 0.02
+    assert (tmp_path / "report" / "report.md").is_file()
+    assert summary["latency"]["other_frames"]["p50_ms"] > 0
+
+
+def test_lsg_odometry_runs_on_a_real_euroc_folder(tmp_path, capsys):
+    from tools.cli import main
+
+    from .conftest import EUROC_MICRO
+
+    assert main(["odometry", str(EUROC_MICRO), "--config", str(REPO / "configs" / "euroc.yaml"),
+                 "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "3 frames" in out and "ATE RMSE" in out
+    assert len(np.loadtxt(tmp_path / "trajectory.tum")) == 3
+
+
+def test_lsg_odometry_on_a_config_without_simulator_is_a_clear_error(tmp_path, capsys):
+    from tools.cli import main
+
+    assert main(["odometry", "sim", "--config", str(REPO / "configs" / "euroc.yaml"), "--out", str(tmp_path)]) == 2
+    assert "has no sim: section" in capsys.readouterr().err
