@@ -175,6 +175,28 @@ class ZenohConfig(_Section):
         return v
 
 
+class MavlinkConfig(_Section):
+    """Poses to the autopilot (onboard/runtime/mavlink_out.py), MAVLink 2 through pymavlink."""
+
+    connection: str = Field(default="udpout:127.0.0.1:14540",
+                            description="pymavlink connection: udpout:HOST:PORT, udpin:HOST:PORT or /dev/ttyXXX,BAUD")
+    system_id: int = Field(default=1, ge=1, le=255, description="the vehicle's system id")
+    component_id: int = Field(default=197, ge=1, le=255, description="197 = MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY")
+    vision_position_estimate: bool = Field(default=False, description="also send VISION_POSITION_ESTIMATE (older "
+                                                                      "autopilots)")
+    heartbeat_hz: float = Field(default=1.0, gt=0)
+    position_sigma_m: float = Field(default=0.02, gt=0, description="position standard deviation at quality 1")
+    rotation_sigma_deg: float = Field(default=0.5, gt=0, description="attitude standard deviation at quality 1")
+
+
+class RuntimeConfig(_Section):
+    """The onboard process (onboard/runtime/process.py)."""
+
+    queue_frames: int = Field(default=4, ge=1, description="input queue; when full the oldest frame is dropped")
+    status_hz: float = Field(default=1.0, gt=0, description="status on Zenoh and in the flight log")
+    stale_after_s: float = Field(default=2.0, gt=0, description="no frame for this long: status says so")
+
+
 class TrajectorySourceConfig(_Section):
     """Where the simulated flight goes: a trajectory file, or a procedural path."""
 
@@ -231,6 +253,8 @@ class Config(_Section):
     submap: SubmapConfig = SubmapConfig()
     loop: LoopConfig = LoopConfig()
     zenoh: ZenohConfig = ZenohConfig()
+    mavlink: MavlinkConfig = MavlinkConfig()
+    runtime: RuntimeConfig = RuntimeConfig()
     sim: Optional[SimConfig] = None
     source: Optional[str] = None
 

@@ -27,14 +27,25 @@ class KltTracker:
                            criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
         self.fb_max_px = fb_max_px
 
-    def track(self, ref_image: np.ndarray, uv_ref: np.ndarray, image: np.ndarray) -> KltTracks:
-        """uv_ref (N, 2) pixels of the reference image -> their positions in ``image``."""
+    def track(self, ref_image: np.ndarray, uv_ref: np.ndarray, image: np.ndarray,
+              uv_guess: np.ndarray | None = None) -> KltTracks:
+        """uv_ref (N, 2) pixels of the reference image -> their positions in ``image``.
+
+        uv_guess (N, 2): predicted positions (e.g. from a motion model) where the search starts; without it the
+        search starts at uv_ref, which loses points that move more than the pyramid reaches.
+        """
         pts = np.ascontiguousarray(uv_ref, dtype=np.float32).reshape(-1, 1, 2)
         if len(pts) == 0:
             return KltTracks(np.zeros((0, 2), np.float32), np.zeros(0, bool))
         a, b = to_gray(ref_image), to_gray(image)
-        fwd, st1, _ = cv2.calcOpticalFlowPyrLK(a, b, pts, None, **self.params)
-        back, st2, _ = cv2.calcOpticalFlowPyrLK(b, a, fwd, None, **self.params)
+        if uv_guess is None:
+            fwd, st1, _ = cv2.calcOpticalFlowPyrLK(a, b, pts, None, **self.params)
+        else:
+            start = np.ascontiguousarray(uv_guess, dtype=np.float32).reshape(-1, 1, 2).copy()
+            fwd, st1, _ = cv2.calcOpticalFlowPyrLK(a, b, pts, start, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+                                                   **self.params)
+        back, st2, _ = cv2.calcOpticalFlowPyrLK(b, a, fwd, pts.copy(), flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+                                                **self.params)
         fb = np.linalg.norm((back - pts).reshape(-1, 2), axis=1)
         uv = fwd.reshape(-1, 2)
         h, w = b.shape[:2]

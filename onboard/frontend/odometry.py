@@ -3,10 +3,13 @@
 - Keyframe: stereo depth, ALIKED keypoints lifted to 3D (keyframe camera frame), matched to the
   previous keyframe with LightGlue; its pose is PnP + RANSAC on those matches (GICP of the depth
   clouds when inliers are few).
-- Frames between keyframes: the keyframe's 3D points are tracked frame to frame by KLT and the
-  pose is PnP against the keyframe (GICP fallback, which then needs this frame's depth).
-- A new keyframe when the tracked points fall under ``min_tracked`` / ``min_tracked_ratio`` or
-  the camera moved ``max_translation_m`` / ``max_rotation_deg`` from the keyframe.
+- Frames between keyframes: the keyframe's 3D points are tracked frame to frame by KLT (the search
+  starts at their projection under a constant-velocity guess) and the pose is PnP against the
+  keyframe; no network and no stereo depth on these frames.
+- A new keyframe when the tracked points fall under ``min_tracked`` / ``min_tracked_ratio``, the
+  camera moved ``max_translation_m`` / ``max_rotation_deg`` from the keyframe, or the KLT pose
+  has fewer than ``prior_pose.min_inliers`` inliers. Its pose comes from LightGlue + PnP; GICP of
+  the depth clouds when that has too few inliers; the KLT pose when both fail.
 - Loss: no pose, a pose of quality under ``min_quality``, or a jump over ``max_step_m``. The
   odometry then re-initialises at the frame (constant-velocity guess, a new keyframe) and counts
   it in ``reset_counter`` (MAVLink ODOMETRY's reset_counter).
@@ -30,7 +33,7 @@ from ..geometry.se3 import inverse, rotation_angle_deg
 from ..io.frames import StereoFrame
 from .features import AlikedExtractor, Features, LightGlueMatcher
 from .klt import KltTracker
-from .prior_pose import PriorPose, estimate_prior_pose
+from .prior_pose import PriorPose, estimate_prior_pose, solve_pnp
 
 
 @dataclass(frozen=True)
@@ -132,21 +135,26 @@ class StereoOdometry:
         if self._keyframe is None:
             self._make_keyframe(frame, gray, self.initial_pose)
             return self._result(frame, self.initial_pose, 1.0, "init", True, len(self._keyframe.points), start)
-        guess = self._last @ self._velocity
-        prior, tracked = self._track_frame(frame, gray, guess)
         kf = self._keyframe
-        if prior is None or prior.quality < self.cfg.odometry.min_quality or self._jumped(kf.T_world_cam @ prior.T_kf_cur):
+        guess = self._last @ self._velocity
+        T_kf_guess = inverse(kf.T_world_cam) @ guess
+        klt, tracked = self._track_frame(gray, T_kf_guess)
+        klt_ok = klt is not None and self._acceptable(klt)
+        if klt_ok and klt.inliers >= self.cfg.prior_pose.min_inliers and not self._needs_keyframe(klt.T_kf_cur, tracked):
+            return self._result(frame, kf.T_world_cam @ klt.T_kf_cur, klt.quality, "klt", False, klt.inliers, start,
+                                tracked)
+        # a keyframe: LightGlue + PnP against the keyframe (GICP fallback), else the KLT pose, else lost
+        prior = self._keyframe_pose(frame, klt.T_kf_cur if klt_ok else T_kf_guess)
+        if prior is None or not self._acceptable(prior):
+            prior = klt if klt_ok else None
+        if prior is None:
             return self._reinitialise(frame, gray, guess, start)
         T_world_cam = kf.T_world_cam @ prior.T_kf_cur
-        if self._needs_keyframe(prior.T_kf_cur, tracked):
-            keyframe_prior = self._keyframe_pose(frame, gray, prior.T_kf_cur)
-            if keyframe_prior is not None and not self._jumped(kf.T_world_cam @ keyframe_prior.T_kf_cur):
-                prior = keyframe_prior
-                T_world_cam = kf.T_world_cam @ prior.T_kf_cur
-            self._make_keyframe(frame, gray, T_world_cam, features=self._pending_features, depth=self._pending_depth)
-            return self._result(frame, T_world_cam, prior.quality, "keyframe", True, prior.inliers, start, tracked)
-        return self._result(frame, T_world_cam, prior.quality, prior.method if prior.method == "gicp" else "klt",
-                            False, prior.inliers, start, tracked)
+        method = "keyframe" if prior is not klt else "klt"
+        self.stats.gicp += prior.method == "gicp"
+        self._make_keyframe(frame, gray, T_world_cam, features=self._pending_features, depth=self._pending_depth)
+        return self._result(frame, T_world_cam, prior.quality, method if prior.method == "pnp" else "gicp", True,
+                            prior.inliers, start, tracked)
 
     # -- steps --------------------------------------------------------------------------------
     def _timed(self, stage: str, fn, *args, **kwargs):
@@ -164,28 +172,35 @@ class StereoOdometry:
             self._pending_depth = self._depth(frame)
         return self._pending_depth
 
-    def _track_frame(self, frame: StereoFrame, gray: np.ndarray, guess: np.ndarray) -> tuple[Optional[PriorPose], int]:
-        """KLT of the keyframe points from the previous frame + PnP against the keyframe (GICP fallback)."""
+    def _track_frame(self, gray: np.ndarray, T_kf_guess: np.ndarray) -> tuple[Optional[PriorPose], int]:
+        """KLT of the keyframe points from the previous frame (search started at their projection under the
+        constant-velocity guess) + PnP against the keyframe. Keeps the PnP inliers as the tracks."""
         kf, track = self._keyframe, self._track
-        tracks = self._timed("klt", self.klt.track, track.image, track.uv, gray)
-        ids, uv = track.ids[tracks.ok], tracks.uv[tracks.ok]
-        self._track = _Track(gray, ids, uv)
         self._pending_depth = None
-        T_kf_guess = inverse(kf.T_world_cam) @ guess
-        prior = self._timed("pnp", estimate_prior_pose, kf.points[ids], uv, self.intrinsics, kf.depth,
-                            lambda: self._frame_depth(frame), self.cfg.prior_pose, T_kf_guess)
-        if prior is not None and prior.method == "pnp":
-            # keep only the PnP inliers as tracks: outliers are wrong tracks and would stay wrong
-            pts = kf.points[ids]
-            T_cur_kf = inverse(prior.T_kf_cur)
-            p = pts @ T_cur_kf[:3, :3].T + T_cur_kf[:3, 3]
-            with np.errstate(divide="ignore", invalid="ignore"):
-                err = np.linalg.norm(self.intrinsics.project(p) - uv, axis=1)
-            keep = (p[:, 2] > 0) & (err < 2 * self.cfg.prior_pose.reprojection_px)
-            self._track = _Track(gray, ids[keep], uv[keep])
-        elif prior is not None:
-            self.stats.gicp += 1
-        return prior, len(self._track.ids)
+        self._pending_features = None
+        T_guess_kf = inverse(T_kf_guess)
+        predicted = kf.points[track.ids] @ T_guess_kf[:3, :3].T + T_guess_kf[:3, 3]
+        in_front = predicted[:, 2] > 0.1
+        uv_guess = track.uv.copy()
+        uv_guess[in_front] = self.intrinsics.project(predicted[in_front])
+        tracks = self._timed("klt", self.klt.track, track.image, track.uv, gray, uv_guess)
+        ids, uv = track.ids[tracks.ok], tracks.uv[tracks.ok]
+        prior = self._timed("pnp", solve_pnp, kf.points[ids], uv, self.intrinsics, self.cfg.prior_pose)
+        if prior is None:
+            self._track = _Track(gray, ids, uv)
+            return None, len(ids)
+        T_cur_kf = inverse(prior.T_kf_cur)
+        p = kf.points[ids] @ T_cur_kf[:3, :3].T + T_cur_kf[:3, 3]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            err = np.linalg.norm(self.intrinsics.project(p) - uv, axis=1)
+        keep = (p[:, 2] > 0) & (err < 2 * self.cfg.prior_pose.reprojection_px)
+        self._track = _Track(gray, ids[keep], uv[keep])
+        return prior, int(keep.sum())
+
+    def _acceptable(self, prior: PriorPose) -> bool:
+        """A usable relative pose: quality over ``min_quality`` and no jump from the previous frame."""
+        return prior.quality >= self.cfg.odometry.min_quality and not self._jumped(self._keyframe.T_world_cam
+                                                                                    @ prior.T_kf_cur)
 
     def _needs_keyframe(self, T_kf_cur: np.ndarray, tracked: int) -> bool:
         o = self.cfg.odometry
@@ -197,7 +212,7 @@ class StereoOdometry:
     def _jumped(self, T_world_cam: np.ndarray) -> bool:
         return float(np.linalg.norm(T_world_cam[:3, 3] - self._last[:3, 3])) > self.cfg.odometry.max_step_m
 
-    def _keyframe_pose(self, frame: StereoFrame, gray: np.ndarray, T_kf_cur_klt: np.ndarray) -> Optional[PriorPose]:
+    def _keyframe_pose(self, frame: StereoFrame, T_kf_cur_start: np.ndarray) -> Optional[PriorPose]:
         """ALIKED on this frame, LightGlue against the keyframe, PnP (GICP fallback)."""
         kf = self._keyframe
         features = self._timed("aliked", self.extractor.extract, frame.left)
@@ -211,7 +226,7 @@ class StereoOdometry:
         has_3d = point >= 0
         return self._timed("pnp", estimate_prior_pose, kf.points[point[has_3d]],
                            features.keypoints[matches.index1[has_3d]], self.intrinsics, kf.depth,
-                           depth, self.cfg.prior_pose, T_kf_cur_klt)
+                           depth, self.cfg.prior_pose, T_kf_cur_start)
 
     def _make_keyframe(self, frame: StereoFrame, gray: np.ndarray, T_world_cam: np.ndarray,
                        features: Optional[Features] = None, depth: Optional[np.ndarray] = None) -> None:
