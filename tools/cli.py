@@ -113,33 +113,48 @@ def _cmd_odometry(a) -> int:
     return 0
 
 
-def _cmd_main(a) -> int:
-    """Today's main job: the simulated flight through the data tooling, end to end (no SLAM yet)."""
-    from onboard.config import load_config
-    from onboard.io.mcap_log import read_ground_truth
-    from onboard.io.trajectory_files import write_tum
-    from tools.convert import convert
-    from tools.sim.simulator import record_simulation
+def _cmd_onboard(a) -> int:
+    """The onboard process until SIGINT / SIGTERM; a status line every ``--print-every`` seconds."""
+    import signal
+    import threading
 
-    out = Path(a.out)
-    out.mkdir(parents=True, exist_ok=True)
+    from onboard.config import load_config
+    from onboard.frontend.odometry import StereoOdometry
+    from onboard.runtime.process import OnboardProcess
+
+    overrides = list(a.overrides)
+    overrides += [f"zenoh.listen={json.dumps(a.listen)}"] if a.listen else []
+    overrides += [f"zenoh.connect={json.dumps(a.connect)}"] if a.connect else []
+    overrides += [f"mavlink.connection={a.mavlink}"] if a.mavlink else []
+    cfg = load_config(a.config, overrides)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    process = OnboardProcess(cfg, StereoOdometry(cfg), log_path=a.log).start()
+    print(f"onboard: listening on {cfg.zenoh.prefix}/camera/stereo (zenoh {cfg.zenoh.mode}, listen {cfg.zenoh.listen}, "
+          f"connect {cfg.zenoh.connect}); MAVLink to {cfg.mavlink.connection}; log {a.log}", flush=True)
+    print("onboard: ready", flush=True)
+    while not stop.wait(a.print_every):
+        st = process.status()
+        f = st["frames"]
+        print(f"onboard: {st['tracking']}; frames received {f['received']}, processed {f['processed']}, dropped "
+              f"{f['dropped_queue']}, skipped {sum(f[k] for k in OnboardProcess.SKIP_KINDS)}; latency p50 "
+              f"{st['latency_receive_to_mavlink']['p50_ms']} ms", flush=True)
+    final = process.stop()
+    print("onboard: stopped; final status " + json.dumps(final), flush=True)
+    return 0
+
+
+def _cmd_main(a) -> int:
+    """The main job: simulated flight -> Zenoh -> onboard process -> MAVLink -> evaluation (tools/main_job.py)."""
+    from onboard.config import load_config
+    from tools.main_job import format_main_summary, run_main_job
+
     cfg = load_config(a.config, a.overrides)
-    log = out / "flight.mcap"
-    print(f"[1/4] rendering the simulated flight ({cfg.source}) -> {log}")
-    s = record_simulation(cfg, log, progress=_Progress("simulate"))
-    print(f"      {s['frames']} frames, {s['fps']:.1f} frames/s")
-    print(f"[2/4] converting the log to a KITTI folder -> {out / 'kitti'}")
-    convert(log, out / "kitti", "kitti", progress=_Progress("convert"))
-    print(f"[3/4] converting the KITTI folder back to MCAP -> {out / 'roundtrip.mcap'}")
-    convert(out / "kitti", out / "roundtrip.mcap", "mcap", progress=_Progress("convert"))
-    stamps, poses = read_ground_truth(out / "roundtrip.mcap")
-    write_tum(out / "roundtrip_gt.tum", stamps, poses)
-    print("[4/4] evaluating the round-tripped ground truth against the original")
-    report, paths = _evaluate(out / "roundtrip_gt.tum", log, "tum", "mcap", None, None, "se3",
-                              out / "report", "ground truth after MCAP -> KITTI -> MCAP")
-    print(f"ATE RMSE {report['ate_m']['rmse']:.2e} m over {report['poses']['matched']} poses "
-          f"(the SLAM estimator joins this job with the onboard runtime)")
-    print(f"report: {paths['markdown']}; plot: {paths['plot']}")
+    if cfg.sim is None:
+        raise ValueError(f"{a.config} has no sim: section; the main job needs a simulator config")
+    summary = run_main_job(cfg, a.config, list(a.overrides), Path(a.out), _Progress)
+    print(format_main_summary(summary))
     return 0
 
 
@@ -196,6 +211,16 @@ def build_parser() -> argparse.ArgumentParser:
     o.add_argument("--out", default="runs/odometry")
     o.add_argument("overrides", nargs="*", metavar="key.sub=value")
     o.set_defaults(func=_cmd_odometry)
+
+    b = sub.add_parser("onboard", help="the onboard process: frames from Zenoh, poses to MAVLink (until SIGINT/SIGTERM)")
+    b.add_argument("--config", default=str(DEFAULT_SIM_CONFIG), help="rig + front-end config (default: %(default)s)")
+    b.add_argument("--listen", action="append", default=[], help="Zenoh endpoint to listen on, e.g. tcp/0.0.0.0:7447")
+    b.add_argument("--connect", action="append", default=[], help="Zenoh endpoint to connect to")
+    b.add_argument("--mavlink", help="pymavlink connection (default: the config's mavlink.connection)")
+    b.add_argument("--log", help="flight log (.mcap) of what the process publishes")
+    b.add_argument("--print-every", type=float, default=5.0, help="seconds between status lines")
+    b.add_argument("overrides", nargs="*", metavar="key.sub=value")
+    b.set_defaults(func=_cmd_onboard)
 
     m = sub.add_parser("main", help="the main job (see README)")
     m.add_argument("--config", default=str(DEFAULT_SIM_CONFIG))

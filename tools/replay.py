@@ -20,23 +20,38 @@ from onboard.runtime.transport import keys, open_session
 
 def replay(src: str | Path, zcfg: ZenohConfig, rate: float = 1.0, encoding: str = "raw",
            session: Optional[zenoh.Session] = None,
-           progress: Optional[Callable[[int, int], None]] = None) -> dict:
-    """Publish every frame of ``src`` on ``<prefix>/camera/stereo``; returns counts and timing."""
+           progress: Optional[Callable[[int, int], None]] = None, wait_for_subscriber_s: float = 0.0) -> dict:
+    """Publish every frame of ``src`` on ``<prefix>/camera/stereo``; returns counts, timing and, per frame,
+    ``published``: (stamp_ns, wall-clock ns just before the put).
+
+    wait_for_subscriber_s: wait up to this long for a subscriber to match before the first frame
+    (a frame published before the route is up is lost); ValueError if none appears.
+    """
     if rate < 0:
         raise ValueError(f"rate must be >= 0, got {rate}")
     seq = open_sequence(src)
     own = session is None
     session = session or open_session(zcfg)
     pub = session.declare_publisher(keys(zcfg.prefix)["stereo"], congestion_control=zenoh.CongestionControl.BLOCK)
-    sent, t_wall0, t_log0 = 0, time.perf_counter(), None
+    sent, t_log0 = 0, None
+    published: list[tuple[int, int]] = []
     try:
+        deadline = time.monotonic() + wait_for_subscriber_s
+        while wait_for_subscriber_s > 0 and not pub.matching_status.matching:
+            if time.monotonic() > deadline:
+                raise ValueError(f"no subscriber on {keys(zcfg.prefix)['stereo']} after {wait_for_subscriber_s} s "
+                                 f"(connect {zcfg.connect}, listen {zcfg.listen})")
+            time.sleep(0.01)
+        t_wall0 = time.perf_counter()
         for frame in seq:
             if rate > 0:
                 t_log0 = frame.stamp_ns if t_log0 is None else t_log0
                 wait = (frame.stamp_ns - t_log0) / 1e9 / rate - (time.perf_counter() - t_wall0)
                 if wait > 0:
                     time.sleep(wait)
-            pub.put(encode_frame(FrameMessage(frame.stamp_ns, frame.left, frame.right), encoding))
+            payload = encode_frame(FrameMessage(frame.stamp_ns, frame.left, frame.right), encoding)
+            published.append((frame.stamp_ns, time.time_ns()))
+            pub.put(payload)
             sent += 1
             if progress is not None:
                 progress(sent, len(seq))
@@ -44,4 +59,5 @@ def replay(src: str | Path, zcfg: ZenohConfig, rate: float = 1.0, encoding: str 
         pub.undeclare()
         if own:
             session.close()
-    return {"sent": sent, "skipped": seq.skipped.count, "seconds": time.perf_counter() - t_wall0}
+    return {"sent": sent, "skipped": seq.skipped.count, "seconds": time.perf_counter() - t_wall0,
+            "published": published}

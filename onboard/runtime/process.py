@@ -1,0 +1,257 @@
+"""The onboard process: stereo frames in over Zenoh, poses out over MAVLink and Zenoh, a flight log.
+
+Threads, so that receiving never waits for compute:
+
+- Zenoh's callback only appends the raw message to a bounded :class:`FrameQueue`. Drop policy:
+  keep the newest; when the queue is full the oldest waiting frame is dropped and counted
+  (``dropped_queue``): the autopilot wants the latest pose, not a backlog.
+- The estimator thread decodes (a corrupt message, a frame of the wrong size or a stamp not after
+  the previous one is skipped and counted, with the reason in the status) and runs the estimator.
+- The publisher thread sends ODOMETRY (+ HEARTBEAT), publishes the pose on Zenoh and writes the
+  flight log; the status (counters, tracking state, latency) goes out at ``runtime.status_hz``.
+
+``stop()`` (SIGINT / SIGTERM in ``lsg onboard``) finishes the frame in work, closes the log and
+the connections. Nothing a peer sends or fails to send stops the process.
+"""
+
+from __future__ import annotations
+
+import collections
+import queue
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional, Protocol
+
+import numpy as np
+
+from ..config import Config
+from ..frontend.odometry import OdometryResult
+from ..io.errors import log
+from ..io.frames import StereoFrame
+from .flight_log import FlightLog
+from .mavlink_out import MavlinkSender, mavlink_quality
+from .messages import MessageError, PoseMessage, decode_frame, encode_pose, encode_status
+from .transport import keys, open_session
+
+
+class Estimator(Protocol):
+    def process(self, frame: StereoFrame) -> OdometryResult: ...
+
+
+@dataclass
+class Received:
+    payload: bytes
+    received_ns: int  # wall clock (time.time_ns) when Zenoh handed it over
+
+
+class FrameQueue:
+    """Bounded, thread-safe, keep-newest queue of received frames."""
+
+    def __init__(self, capacity: int) -> None:
+        self._items: collections.deque[Received] = collections.deque()
+        self._capacity = capacity
+        self._cond = threading.Condition()
+        self.dropped = 0
+
+    def put(self, item: Received) -> None:
+        with self._cond:
+            if len(self._items) >= self._capacity:
+                self._items.popleft()
+                self.dropped += 1
+            self._items.append(item)
+            self._cond.notify()
+
+    def get(self, timeout: float) -> Optional[Received]:
+        with self._cond:
+            if not self._items:
+                self._cond.wait(timeout)
+            return self._items.popleft() if self._items else None
+
+    def __len__(self) -> int:
+        with self._cond:
+            return len(self._items)
+
+
+def _percentiles(values) -> dict:
+    if not values:
+        return {"p50_ms": None, "p99_ms": None}
+    ms = np.asarray(values) * 1e3
+    return {"p50_ms": round(float(np.percentile(ms, 50)), 2), "p99_ms": round(float(np.percentile(ms, 99)), 2)}
+
+
+class OnboardProcess:
+    """Runs an estimator on the frames of ``<prefix>/camera/stereo``; see the module docstring."""
+
+    SKIP_KINDS = ("corrupt", "wrong_size", "out_of_order", "estimator_error")
+
+    def __init__(self, cfg: Config, estimator: Estimator, log_path: Optional[str | Path] = None,
+                 session=None) -> None:
+        self.cfg = cfg
+        self.estimator = estimator
+        self.calibration = cfg.rig.calibration
+        self.queue = FrameQueue(cfg.runtime.queue_frames)
+        self.mavlink = MavlinkSender(cfg.mavlink, cfg.rig.T_body_cam_matrix)
+        self._own_session = session is None
+        self.session = session or open_session(cfg.zenoh)
+        self.keys = keys(cfg.zenoh.prefix)
+        self.flight_log = FlightLog(log_path, {"config": str(cfg.source)}) if log_path else None
+        self.counts = {"received": 0, "processed": 0, **{k: 0 for k in self.SKIP_KINDS}}
+        self.last_reason: dict[str, str] = {}
+        self.tracking = "waiting for frames"
+        self.reset_counter = 0
+        self._latency = collections.deque(maxlen=200)  # receive -> MAVLink sent, s
+        self._compute = collections.deque(maxlen=200)  # estimator, s
+        self._last_receive = 0.0
+        self._last_stamp: Optional[int] = None
+        self._index = 0
+        self._outbox: queue.Queue = queue.Queue()
+        self._stop = threading.Event()  # estimator and status threads
+        self._drain = threading.Event()  # publisher: set once the estimator has stopped
+        self._threads: dict[str, threading.Thread] = {}
+        self._subscriber = None
+        self._pose_pub = self.session.declare_publisher(self.keys["pose"])
+        self._status_pub = self.session.declare_publisher(self.keys["status"])
+
+    # -- life cycle ---------------------------------------------------------------------------
+    def start(self) -> "OnboardProcess":
+        self._subscriber = self.session.declare_subscriber(self.keys["stereo"], self._on_frame)
+        for target, name in ((self._estimate_loop, "estimator"), (self._publish_loop, "publisher"),
+                             (self._status_loop, "status")):
+            self._threads[name] = threading.Thread(target=target, name=f"onboard-{name}", daemon=True)
+            self._threads[name].start()
+        return self
+
+    def stop(self, timeout: float = 10.0) -> dict:
+        """Stop receiving, finish the work in hand, close log and connections; returns the final status."""
+        if self._subscriber is not None:
+            self._subscriber.undeclare()
+            self._subscriber = None
+        self._stop.set()
+        for name in ("estimator", "status"):
+            self._threads[name].join(timeout)
+        self._drain.set()
+        self._threads["publisher"].join(timeout)
+        final = self.status()
+        self._write_status(final)
+        if self.flight_log is not None:
+            self.flight_log.close()
+        self.mavlink.close()
+        self._pose_pub.undeclare()
+        self._status_pub.undeclare()
+        if self._own_session:
+            self.session.close()
+        return final
+
+    # -- receiving ----------------------------------------------------------------------------
+    def _on_frame(self, sample) -> None:
+        """Zenoh's thread: hand the bytes over and return at once."""
+        self.counts["received"] += 1
+        self._last_receive = time.monotonic()
+        self.queue.put(Received(sample.payload.to_bytes(), time.time_ns()))
+
+    def _skip(self, kind: str, reason: str) -> None:
+        self.counts[kind] += 1
+        self.last_reason[kind] = reason
+        log.warning("onboard: skipped a frame (%s): %s", kind, reason)
+
+    def _frame(self, item: Received) -> Optional[StereoFrame]:
+        try:
+            msg = decode_frame(item.payload)
+        except MessageError as e:
+            self._skip("corrupt", str(e))
+            return None
+        intr = self.calibration.intrinsics
+        if msg.left.shape[:2] != (intr.height, intr.width) or (msg.left.ndim == 3) != (self.cfg.rig.channels == 3):
+            self._skip("wrong_size", f"frame {msg.stamp_ns}: {msg.left.shape}, the rig is "
+                                     f"{intr.width}x{intr.height}x{self.cfg.rig.channels}")
+            return None
+        if self._last_stamp is not None and msg.stamp_ns <= self._last_stamp:
+            self._skip("out_of_order", f"frame {msg.stamp_ns} is not after {self._last_stamp}")
+            return None
+        self._last_stamp = msg.stamp_ns
+        frame = StereoFrame(self._index, msg.stamp_ns, msg.left, msg.right, self.calibration)
+        self._index += 1
+        return frame
+
+    def _estimate_loop(self) -> None:
+        while not self._stop.is_set():
+            item = self.queue.get(timeout=0.1)
+            if item is None:
+                continue
+            dequeued_ns = time.time_ns()
+            frame = self._frame(item)
+            if frame is None:
+                continue
+            t0 = time.perf_counter()
+            try:
+                result = self.estimator.process(frame)
+            except Exception as e:  # an estimator bug must not take the autopilot's pose stream down
+                self._skip("estimator_error", f"frame {frame.stamp_ns}: {type(e).__name__}: {e}")
+                continue
+            compute_s = time.perf_counter() - t0
+            self.counts["processed"] += 1
+            self._outbox.put(("pose", item, dequeued_ns, compute_s, result))
+
+    # -- publishing ---------------------------------------------------------------------------
+    def _publish_loop(self) -> None:
+        while not (self._drain.is_set() and self._outbox.empty()):
+            try:
+                kind, *payload = self._outbox.get(timeout=0.1)
+            except queue.Empty:
+                self.mavlink.heartbeat()
+                continue
+            if kind == "status":
+                self._write_status(payload[0])
+            else:
+                self._publish_pose(*payload)
+            self.mavlink.heartbeat()
+
+    def _publish_pose(self, item: Received, dequeued_ns: int, compute_s: float, r: OdometryResult) -> None:
+        lost = r.quality < 0
+        self.tracking = "lost" if lost else "ok"
+        self.reset_counter = r.reset_counter
+        body = self.mavlink.send_pose(r.stamp_ns, r.T_world_cam, r.quality, r.reset_counter)
+        self._pose_pub.put(encode_pose(PoseMessage(r.stamp_ns, r.T_world_cam, max(r.quality, 0.0), r.reset_counter,
+                                                   "lost" if lost else "ok")))
+        sent_ns = time.time_ns()
+        self._latency.append((sent_ns - item.received_ns) / 1e9)
+        self._compute.append(compute_s)
+        if self.flight_log is not None:
+            self.flight_log.pose(r.stamp_ns, r.T_world_cam, {
+                "stamp_ns": r.stamp_ns, "quality": r.quality, "mavlink_quality": mavlink_quality(r.quality),
+                "method": r.method, "keyframe": r.is_keyframe, "inliers": r.inliers, "tracked": r.tracked,
+                "reset_counter": r.reset_counter, "position_frd": body.position.tolist(),
+                "quaternion_frd": body.quaternion.tolist(), "velocity_body": body.velocity.tolist(),
+                "received_ns": item.received_ns, "queue_ms": (dequeued_ns - item.received_ns) / 1e6,
+                "compute_ms": compute_s * 1e3, "sent_ns": sent_ns, "latency_ms": (sent_ns - item.received_ns) / 1e6,
+            })
+
+    def _status_loop(self) -> None:
+        period = 1.0 / self.cfg.runtime.status_hz
+        while not self._stop.wait(period):
+            self._outbox.put(("status", self.status()))
+
+    def _write_status(self, status: dict) -> None:
+        self._status_pub.put(encode_status(status))
+        if self.flight_log is not None:
+            self.flight_log.status(time.time_ns(), status)
+
+    def status(self) -> dict:
+        """Counters, tracking state and latency figures (what goes out on ``<prefix>/slam/status``)."""
+        waiting = self._last_receive == 0 or time.monotonic() - self._last_receive > self.cfg.runtime.stale_after_s
+        tracking = self.tracking
+        if waiting:
+            tracking = "waiting for frames" if self._last_receive == 0 else (
+                f"no frame for {time.monotonic() - self._last_receive:.1f} s (last state: {self.tracking})")
+        return {
+            "tracking": tracking,
+            "frames": {**self.counts, "dropped_queue": self.queue.dropped, "queued": len(self.queue)},
+            "skip_reasons": dict(self.last_reason),
+            "reset_counter": self.reset_counter,
+            "latency_receive_to_mavlink": _percentiles(list(self._latency)),
+            "latency_estimator": _percentiles(list(self._compute)),
+            "mavlink": {"connection": self.cfg.mavlink.connection, "sent": self.mavlink.sent,
+                        "errors": self.mavlink.errors, "last_error": self.mavlink.last_error},
+        }

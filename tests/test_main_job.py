@@ -1,0 +1,31 @@
+"""The README's main job end to end on a short, small flight: render -> Zenoh -> `lsg onboard` (a child
+process, stopped by SIGTERM) -> MAVLink -> evaluation."""
+import json
+
+from tools.cli import main
+
+from .conftest import REPO
+
+SMALL = ["rig.width=320", "rig.height=240", "rig.cx=159.5", "rig.cy=119.5", "rig.fx=190.0", "rig.fy=190.0",
+         "stereo.num_disparities=64", "sim.trajectory.start_s=10.0", "sim.trajectory.num_frames=40",
+         "runtime.queue_frames=40"]
+
+
+def test_main_job_runs_end_to_end_and_reports(tmp_path, capsys):
+    out = tmp_path / "main"
+    assert main(["main", "--config", str(REPO / "configs" / "sim_indoor.yaml"), "--out", str(out), *SMALL]) == 0
+    printed = capsys.readouterr().out
+    for step in ("[1/5]", "[2/5]", "[3/5]", "[4/5]", "[5/5]", "ATE RMSE", "latency frame published"):
+        assert step in printed
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["frames_published"] == 40
+    assert summary["odometry_received"] + summary["frames_dropped"] == 40
+    assert summary["odometry_received"] >= 30
+    assert summary["ate_rmse_m"] < 0.05
+    assert summary["latency_ms"]["p50"] > 0
+    # SIGTERM closed the onboard flight log properly
+    assert (out / "onboard.mcap").is_file() and not (out / "onboard.mcap.partial").exists()
+    assert (out / "report" / "report.md").is_file()
+    # a second run reuses the rendered flight
+    assert main(["main", "--config", str(REPO / "configs" / "sim_indoor.yaml"), "--out", str(out), *SMALL]) == 0
+    assert "reused" in capsys.readouterr().out

@@ -1,0 +1,181 @@
+"""The onboard process on loopback with the real parts: Zenoh publisher -> onboard (real odometry) ->
+MAVLink receiver (pymavlink over UDP), the flight log, and what happens with bad input."""
+import time
+
+import numpy as np
+import pytest
+
+from onboard.config import load_config
+from onboard.frontend.odometry import StereoOdometry
+from onboard.runtime.flight_log import read_flight_log
+from onboard.runtime.mavlink_out import FrdConverter
+from onboard.runtime.messages import FrameMessage, decode_status, encode_frame
+from onboard.runtime.process import OnboardProcess
+from onboard.runtime.transport import keys, open_session
+from onboard.config import ZenohConfig
+from tools.mavlink_listener import MavlinkListener
+from tools.sim.simulator import StereoSimulator
+
+from .conftest import REPO
+
+ZENOH_PORT, MAVLINK_PORT = 17461, 14661
+
+
+def _cfg(zenoh_port, mavlink_port, *extra):
+    return load_config(REPO / "configs" / "sim_indoor.yaml", [
+        "rig.width=320", "rig.height=240", "rig.cx=159.5", "rig.cy=119.5", "rig.fx=190.0", "rig.fy=190.0",
+        "stereo.num_disparities=64", "sim.trajectory.start_s=10.0", "sim.trajectory.num_frames=24",
+        f"zenoh.listen=['tcp/127.0.0.1:{zenoh_port}']", f"mavlink.connection=udpout:127.0.0.1:{mavlink_port}",
+        "runtime.status_hz=5", *extra])
+
+
+@pytest.fixture(scope="module")
+def flight():
+    cfg = _cfg(0, 0)
+    return list(StereoSimulator(cfg))
+
+
+class Publisher:
+    """A camera driver on Zenoh: publishes encoded frames to the onboard process."""
+
+    def __init__(self, port):
+        self.session = open_session(ZenohConfig(connect=[f"tcp/127.0.0.1:{port}"]))
+        self.pub = self.session.declare_publisher(keys("drone")["stereo"])
+        deadline = time.time() + 5
+        while not self.pub.matching_status.matching and time.time() < deadline:
+            time.sleep(0.01)
+        assert self.pub.matching_status.matching, "the onboard subscriber never appeared"
+
+    def send(self, payload: bytes, pause: float = 0.0):
+        self.pub.put(payload)
+        time.sleep(pause)
+
+    def close(self):
+        self.pub.undeclare()
+        self.session.close()
+
+
+def _frame_bytes(f, **kw):
+    return encode_frame(FrameMessage(f.stamp_ns, f.left, f.right), **kw)
+
+
+def _wait(cond, timeout=20.0):
+    deadline = time.time() + timeout
+    while not cond() and time.time() < deadline:
+        time.sleep(0.02)
+    return cond()
+
+
+def _run(tmp_path, frames_or_payloads, zport, mport, pause=0.12, *extra):
+    cfg = _cfg(zport, mport, *extra)
+    listener = MavlinkListener(f"udpin:127.0.0.1:{mport}").start()
+    process = OnboardProcess(cfg, StereoOdometry(cfg), log_path=tmp_path / "onboard.mcap").start()
+    statuses = []
+    watcher = open_session(ZenohConfig(connect=[f"tcp/127.0.0.1:{zport}"]))
+    sub = watcher.declare_subscriber(keys("drone")["status"], lambda s: statuses.append(decode_status(s.payload.to_bytes())))
+    pub = Publisher(zport)
+    try:
+        for p in frames_or_payloads:
+            pub.send(p, pause)
+        expected = len(frames_or_payloads)
+        _wait(lambda: process.counts["processed"] + sum(process.counts[k] for k in OnboardProcess.SKIP_KINDS)
+              + process.queue.dropped >= expected)
+        time.sleep(0.3)
+    finally:
+        pub.close()
+        final = process.stop()
+        sub.undeclare()
+        watcher.close()
+        time.sleep(0.2)
+        listener.stop()
+    return cfg, final, listener, statuses
+
+
+def test_frames_in_poses_out_match_the_estimator_and_the_log(tmp_path, flight):
+    frames = flight[:16]
+    cfg, final, listener, statuses = _run(tmp_path, [_frame_bytes(f) for f in frames], ZENOH_PORT, MAVLINK_PORT)
+    odo = listener.of_type("ODOMETRY")
+    assert final["frames"]["processed"] == 16 and final["frames"]["dropped_queue"] == 0
+    assert len(odo) == 16
+    assert [m["time_usec"] for m in odo] == [f.stamp_ns // 1000 for f in frames]
+    assert all(m["frame_id"] == 20 and m["child_frame_id"] == 12 for m in odo)
+    assert all(abs(np.linalg.norm(m["q"]) - 1) < 1e-5 for m in odo)
+    assert all(m["reset_counter"] == 0 and 0 < m["quality"] <= 100 for m in odo)
+    # the poses sent are the estimator's, converted to FRD: rebuild them from the flight log
+    records = read_flight_log(tmp_path / "onboard.mcap")
+    assert len(records["/slam/odometry"]) == 16 and records["/slam/status"]
+    np.testing.assert_allclose([[m["x"], m["y"], m["z"]] for m in odo],
+                               [r["position_frd"] for r in records["/slam/odometry"]], atol=1e-5)
+    # and they follow the ground truth: the body moved as the simulated drone did
+    frd = FrdConverter(cfg.rig.T_body_cam_matrix)
+    truth = [frd.convert(f.stamp_ns, f.T_world_cam).position for f in frames]
+    err = np.linalg.norm(np.array([[m["x"], m["y"], m["z"]] for m in odo]) - np.array(truth), axis=1)
+    assert err.max() < 0.05
+    assert listener.of_type("HEARTBEAT")
+    assert any(s["tracking"] == "ok" for s in statuses)
+    assert final["latency_receive_to_mavlink"]["p50_ms"] > 0
+
+
+def test_corrupt_wrong_size_and_out_of_order_frames_are_skipped_and_told(tmp_path, flight):
+    f = flight
+    good = [_frame_bytes(x) for x in f[:6]]
+    corrupt = bytearray(good[3])
+    corrupt[0:4] = b"XXXX"
+    small = encode_frame(FrameMessage(f[4].stamp_ns - 1, f[4].left[:100, :100].copy(), f[4].right[:100, :100].copy()))
+    truncated = good[4][:-1000]
+    payloads = good[:3] + [bytes(corrupt), small, truncated, good[2], good[4], good[5]]
+    _, final, listener, _ = _run(tmp_path, payloads, ZENOH_PORT + 1, MAVLINK_PORT + 1)
+    counts = final["frames"]
+    assert counts["corrupt"] == 2 and counts["wrong_size"] == 1 and counts["out_of_order"] == 1
+    assert counts["processed"] == 5
+    assert "bad magic" in final["skip_reasons"]["corrupt"] or "bytes" in final["skip_reasons"]["corrupt"]
+    assert "the rig is 320x240" in final["skip_reasons"]["wrong_size"]
+    assert len(listener.of_type("ODOMETRY")) == 5
+
+
+def test_a_burst_faster_than_compute_drops_the_oldest_and_counts(tmp_path, flight):
+    payloads = [_frame_bytes(x) for x in flight[:24]]
+    _, final, listener, _ = _run(tmp_path, payloads, ZENOH_PORT + 2, MAVLINK_PORT + 2, 0.0, "runtime.queue_frames=2")
+    counts = final["frames"]
+    assert counts["received"] == 24
+    assert counts["dropped_queue"] > 0
+    assert counts["processed"] + counts["dropped_queue"] == 24
+    stamps = [m["time_usec"] for m in listener.of_type("ODOMETRY")]
+    assert stamps == sorted(stamps) and stamps[-1] == flight[23].stamp_ns // 1000  # the newest frame got a pose
+
+
+def test_a_forced_reinitialisation_increments_the_reset_counter(tmp_path, flight):
+    f = flight
+    blank = FrameMessage(f[8].stamp_ns, np.zeros_like(f[8].left), np.zeros_like(f[8].right))
+    payloads = [_frame_bytes(x) for x in f[:8]] + [encode_frame(blank)] + [_frame_bytes(x) for x in f[9:20]]
+    _, final, listener, _ = _run(tmp_path, payloads, ZENOH_PORT + 3, MAVLINK_PORT + 3)
+    odo = listener.of_type("ODOMETRY")
+    resets = [m["reset_counter"] for m in odo]
+    assert resets[:8] == [0] * 8 and resets[8] == 1
+    assert odo[8]["quality"] == -1 and np.isnan(odo[8]["pose_covariance"][0])
+    assert resets == sorted(resets) and odo[-1]["quality"] > 0
+    assert final["reset_counter"] == resets[-1]
+
+
+def test_the_publisher_can_leave_and_come_back_and_an_absent_autopilot_is_survived(tmp_path, flight):
+    cfg = _cfg(ZENOH_PORT + 4, MAVLINK_PORT + 4)  # nobody listens on the MAVLink port
+    process = OnboardProcess(cfg, StereoOdometry(cfg), log_path=tmp_path / "onboard.mcap").start()
+    try:
+        pub = Publisher(ZENOH_PORT + 4)
+        for x in flight[:5]:
+            pub.send(_frame_bytes(x), 0.12)
+        pub.close()
+        assert _wait(lambda: process.counts["processed"] == 5)
+        time.sleep(cfg.runtime.stale_after_s + 0.3)
+        assert process.status()["tracking"].startswith("no frame for")
+        pub = Publisher(ZENOH_PORT + 4)
+        for x in flight[5:10]:
+            pub.send(_frame_bytes(x, encoding="png"), 0.12)
+        assert _wait(lambda: process.counts["processed"] == 10)
+        assert process.status()["tracking"] == "ok"
+        pub.close()
+    finally:
+        final = process.stop()
+    assert final["frames"]["processed"] == 10
+    assert final["mavlink"]["sent"] + final["mavlink"]["errors"] == 10
+    assert (tmp_path / "onboard.mcap").is_file() and not (tmp_path / "onboard.mcap.partial").exists()

@@ -1,0 +1,204 @@
+"""The README's main job: a simulated flight through the whole onboard system, end to end.
+
+1. render the simulated stereo flight to an MCAP log (reused when the config has not changed);
+2. start a MAVLink receiver standing for the autopilot and the onboard process (``lsg onboard``,
+   a separate OS process) on loopback;
+3. replay the log over Zenoh in real time into the onboard process;
+4. stop the onboard process with SIGTERM, as a companion computer's service manager would;
+5. evaluate the ODOMETRY poses the receiver got against the ground truth (both in the local FRD
+   frame): ATE, KITTI drift, latency frame published -> ODOMETRY received, frames dropped.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from onboard.config import Config, ZenohConfig
+from onboard.geometry.se3 import make_pose, quat_to_rot
+from onboard.io.mcap_log import McapLogReader, read_ground_truth
+from onboard.io.trajectory_files import write_tum
+from onboard.runtime.mavlink_out import FrdConverter
+from tools.mavlink_listener import MavlinkListener
+from tools.replay import replay
+
+ZENOH_ENDPOINT = "tcp/127.0.0.1:7447"
+MAVLINK_PORT = 14550
+
+
+def _config_digest(cfg: Config) -> str:
+    return hashlib.sha256(cfg.model_dump_json(exclude={"source"}).encode()).hexdigest()[:16]
+
+
+def render_or_reuse(cfg: Config, log: Path, progress: Callable) -> str:
+    """The flight log for ``cfg``: reused when a complete log of the same config is there."""
+    from tools.sim.simulator import record_simulation
+
+    digest = _config_digest(cfg)
+    stamp = log.with_suffix(".config-digest")
+    if log.is_file() and stamp.is_file() and stamp.read_text().strip() == digest:
+        try:
+            if len(McapLogReader(log)) == cfg.sim.trajectory.num_frames:
+                return "reused"
+        except Exception:  # an unreadable old log is simply rendered again
+            pass
+    summary = record_simulation(cfg, log, progress=progress)
+    stamp.write_text(digest + "\n")
+    return f"rendered {summary['frames']} frames at {summary['fps']:.1f} frames/s"
+
+
+class OnboardSubprocess:
+    """``lsg onboard`` as a child process, its output relayed with a prefix."""
+
+    def __init__(self, config: str, overrides: list[str], log: Path, mavlink: str) -> None:
+        cmd = [sys.executable, "-m", "tools.cli", "onboard", "--config", config, "--listen", ZENOH_ENDPOINT,
+               "--mavlink", mavlink, "--log", str(log), "--print-every", "5", *overrides]
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1,
+                                     env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        self.ready = threading.Event()
+        self.final: dict = {}
+        self.lines: list[str] = []
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            line = line.rstrip()
+            self.lines.append(line)
+            if line == "onboard: ready":
+                self.ready.set()
+            if line.startswith("onboard: stopped; final status "):
+                self.final = json.loads(line.split("final status ", 1)[1])
+            else:
+                print(f"      | {line}", flush=True)
+
+    def wait_ready(self, timeout: float) -> None:
+        if not self.ready.wait(timeout) or self.proc.poll() is not None:
+            self.proc.kill()
+            raise RuntimeError("the onboard process did not start:\n" + "\n".join(self.lines[-20:]))
+
+    def terminate(self, timeout: float = 30.0) -> dict:
+        self.proc.send_signal(signal.SIGTERM)
+        try:
+            self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            raise RuntimeError("the onboard process did not stop within 30 s of SIGTERM") from None
+        self._reader.join(5)
+        if self.proc.returncode != 0:
+            raise RuntimeError(f"the onboard process exited with {self.proc.returncode}:\n" + "\n".join(self.lines[-20:]))
+        return self.final
+
+
+def received_trajectory(odometry: list[dict]) -> tuple[np.ndarray, np.ndarray]:
+    """ODOMETRY messages -> (stamps_ns, body poses in local FRD), by time_usec."""
+    stamps = np.array([m["time_usec"] * 1000 for m in odometry], dtype=np.int64)  # evaluation tolerates the < 1 us
+    poses = np.stack([make_pose(quat_to_rot(np.array(m["q"])), [m["x"], m["y"], m["z"]]) for m in odometry])
+    return stamps, poses
+
+
+def ground_truth_frd(log: Path, T_body_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The log's ground-truth camera poses as body poses in the local FRD frame of the first one."""
+    stamps, poses = read_ground_truth(log)
+    frd = FrdConverter(T_body_cam)
+    body = []
+    for s, T in zip(stamps, poses):
+        b = frd.convert(int(s), T)
+        body.append(make_pose(quat_to_rot(b.quaternion), b.position))
+    return stamps, np.stack(body)
+
+
+def run_main_job(cfg: Config, config_path: str, overrides: list[str], out: Path, progress_factory) -> dict:
+    """Run the five steps; returns the summary that is printed and written to ``out/summary.json``."""
+    from offboard.evaluation.report import evaluate_trajectory, write_report
+
+    out.mkdir(parents=True, exist_ok=True)
+    log = out / "flight.mcap"
+    t0 = time.perf_counter()
+    print(f"[1/5] simulated flight ({config_path}, {cfg.sim.trajectory.num_frames} frames) -> {log}", flush=True)
+    print(f"      {render_or_reuse(cfg, log, progress_factory('simulate'))}", flush=True)
+
+    print(f"[2/5] starting the MAVLink receiver (udpin:127.0.0.1:{MAVLINK_PORT}) and the onboard process", flush=True)
+    listener = MavlinkListener(f"udpin:127.0.0.1:{MAVLINK_PORT}").start()
+    onboard = OnboardSubprocess(config_path, overrides, out / "onboard.mcap", f"udpout:127.0.0.1:{MAVLINK_PORT}")
+    try:
+        onboard.wait_ready(120)
+        print(f"[3/5] replaying the flight over Zenoh in real time ({cfg.rig.rate_hz:g} Hz) into the onboard process",
+              flush=True)
+        zcfg = ZenohConfig(prefix=cfg.zenoh.prefix, connect=[ZENOH_ENDPOINT])
+        sent = replay(log, zcfg, rate=1.0, progress=progress_factory("replay"), wait_for_subscriber_s=30.0)
+        # let the last frames through the estimator and the MAVLink link
+        deadline = time.time() + 10
+        while time.time() < deadline:
+            count = len(listener.of_type("ODOMETRY"))
+            time.sleep(0.5)
+            if len(listener.of_type("ODOMETRY")) == count:
+                break
+        print("[4/5] stopping the onboard process (SIGTERM)", flush=True)
+        final = onboard.terminate()
+    finally:
+        if onboard.proc.poll() is None:
+            onboard.proc.kill()
+        listener.stop()
+    listener.save(out / "mavlink_received.jsonl")
+
+    print("[5/5] evaluating the poses the autopilot received against the ground truth", flush=True)
+    odometry = listener.of_type("ODOMETRY")
+    if not odometry:
+        raise RuntimeError("the MAVLink receiver got no ODOMETRY message")
+    est = received_trajectory(odometry)
+    gt = ground_truth_frd(log, cfg.rig.T_body_cam_matrix)
+    write_tum(out / "received_frd.tum", *est)
+    write_tum(out / "ground_truth_frd.tum", *gt)
+    report, assoc = evaluate_trajectory(est, gt, align="se3", name="poses received over MAVLink (local FRD)")
+    paths = write_report(report, assoc, out / "report")
+    published = {stamp // 1000: wall for stamp, wall in sent["published"]}  # ODOMETRY carries microseconds
+    latency_ms = np.array([(m["received_ns"] - published[m["time_usec"]]) / 1e6 for m in odometry
+                           if m["time_usec"] in published])
+    frames = final.get("frames", {})
+    summary = {
+        "frames_published": sent["sent"],
+        "odometry_received": len(odometry),
+        "frames_dropped": frames.get("dropped_queue"),
+        "frames_skipped": {k: frames.get(k) for k in ("corrupt", "wrong_size", "out_of_order", "estimator_error")},
+        "resets": int(max(m["reset_counter"] for m in odometry)),
+        "ate_rmse_m": report["ate_m"]["rmse"],
+        "kitti_translation_pct": report["kitti"]["translation_pct"],
+        "path_length_m": report["kitti"]["path_length_m"],
+        "latency_ms": {"p50": float(np.percentile(latency_ms, 50)), "p99": float(np.percentile(latency_ms, 99))},
+        "wall_s": time.perf_counter() - t0,
+        "report": str(paths["markdown"]),
+        "plot": str(paths["plot"]),
+        "flight_log": str(out / "onboard.mcap"),
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+def format_main_summary(s: dict) -> str:
+    drift = "n/a" if s["kitti_translation_pct"] is None else f"{s['kitti_translation_pct']:.2f} %"
+    return "\n".join([
+        "",
+        "| result | value |",
+        "|---|---|",
+        f"| frames published / ODOMETRY received | {s['frames_published']} / {s['odometry_received']} |",
+        f"| frames dropped (queue) / skipped | {s['frames_dropped']} / {sum(v or 0 for v in s['frames_skipped'].values())} |",
+        f"| re-initialisations (reset_counter) | {s['resets']} |",
+        f"| ATE RMSE (SE(3)-aligned) | {s['ate_rmse_m']:.3f} m over {s['path_length_m']:.1f} m |",
+        f"| KITTI translational drift | {drift} |",
+        f"| latency frame published -> ODOMETRY received | p50 {s['latency_ms']['p50']:.1f} ms, "
+        f"p99 {s['latency_ms']['p99']:.1f} ms |",
+        f"| wall time | {s['wall_s']:.0f} s |",
+        "",
+        f"report: {s['report']}; plot: {s['plot']}; onboard flight log: {s['flight_log']}",
+    ])

@@ -1,0 +1,57 @@
+"""A small MAVLink receiver standing in for the autopilot: records every ODOMETRY,
+VISION_POSITION_ESTIMATE and HEARTBEAT it gets, with the wall-clock time of arrival."""
+from __future__ import annotations
+
+import json
+import os
+import threading
+import time
+from pathlib import Path
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil  # noqa: E402
+
+RECORDED = ("ODOMETRY", "VISION_POSITION_ESTIMATE", "HEARTBEAT")
+
+
+class MavlinkListener:
+    """Receives on ``connection`` (e.g. ``udpin:127.0.0.1:14540``) in a thread until ``stop()``."""
+
+    def __init__(self, connection: str) -> None:
+        self.connection = mavutil.mavlink_connection(connection, dialect="common")
+        self.messages: list[dict] = []
+        self.bad = 0  # messages that failed MAVLink's checksum / parsing
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="mavlink-listener", daemon=True)
+
+    def start(self) -> "MavlinkListener":
+        self._thread.start()
+        return self
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            msg = self.connection.recv_match(blocking=True, timeout=0.1)
+            if msg is None:
+                continue
+            kind = msg.get_type()
+            if kind == "BAD_DATA":
+                self.bad += 1
+            elif kind in RECORDED:
+                record = msg.to_dict()
+                record["received_ns"] = time.time_ns()
+                record["source"] = [msg.get_srcSystem(), msg.get_srcComponent()]
+                record["mavlink_version"] = 2 if msg.get_msgbuf()[0] == 0xFD else 1  # the frame's start byte
+                self.messages.append(record)
+
+    def of_type(self, kind: str) -> list[dict]:
+        return [m for m in self.messages if m["mavpackettype"] == kind]
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(2.0)
+        self.connection.close()
+
+    def save(self, path: str | Path) -> None:
+        with open(path, "w") as f:
+            for m in self.messages:
+                f.write(json.dumps(m, default=float) + "\n")
