@@ -29,6 +29,9 @@ from onboard.geometry.se3 import make_pose, quat_to_rot
 from onboard.io.mcap_log import McapLogReader, read_ground_truth
 from onboard.io.trajectory_files import write_tum
 from onboard.runtime.mavlink_out import FrdConverter
+from onboard.runtime.messages import decode_status
+from onboard.runtime.process import OnboardProcess
+from onboard.runtime.transport import keys, open_session
 from tools.mavlink_listener import MavlinkListener
 from tools.replay import replay
 
@@ -100,6 +103,15 @@ class OnboardSubprocess:
         return self.final
 
 
+def _all_accounted(status: dict, sent: int) -> bool:
+    """Every published frame received and either processed, dropped or skipped, per the onboard status."""
+    f = status.get("frames")
+    if not f or f["received"] < sent or f["queued"]:
+        return False
+    done = f["processed"] + f["dropped_queue"] + sum(f[k] for k in OnboardProcess.SKIP_KINDS)
+    return done >= f["received"]
+
+
 def received_trajectory(odometry: list[dict]) -> tuple[np.ndarray, np.ndarray]:
     """ODOMETRY messages -> (stamps_ns, body poses in local FRD), by time_usec."""
     stamps = np.array([m["time_usec"] * 1000 for m in odometry], dtype=np.int64)  # evaluation tolerates the < 1 us
@@ -136,14 +148,21 @@ def run_main_job(cfg: Config, config_path: str, overrides: list[str], out: Path,
         print(f"[3/5] replaying the flight over Zenoh in real time ({cfg.rig.rate_hz:g} Hz) into the onboard process",
               flush=True)
         zcfg = ZenohConfig(prefix=cfg.zenoh.prefix, connect=[ZENOH_ENDPOINT])
-        sent = replay(log, zcfg, rate=1.0, progress=progress_factory("replay"), wait_for_subscriber_s=30.0)
-        # let the last frames through the estimator and the MAVLink link
-        deadline = time.time() + 10
-        while time.time() < deadline:
-            count = len(listener.of_type("ODOMETRY"))
-            time.sleep(0.5)
-            if len(listener.of_type("ODOMETRY")) == count:
-                break
+        session = open_session(zcfg)
+        status: dict = {}
+        sub = session.declare_subscriber(keys(cfg.zenoh.prefix)["status"],
+                                         lambda s: status.update(decode_status(s.payload.to_bytes())))
+        try:
+            sent = replay(log, zcfg, rate=1.0, session=session, progress=progress_factory("replay"),
+                          wait_for_subscriber_s=30.0)
+            # let the last frames through the estimator (its status tells when every frame is accounted for)
+            deadline = time.time() + 120
+            while time.time() < deadline and not _all_accounted(status, sent["sent"]):
+                time.sleep(0.1)
+            time.sleep(0.3)  # the last ODOMETRY on its way over UDP
+        finally:
+            sub.undeclare()
+            session.close()
         print("[4/5] stopping the onboard process (SIGTERM)", flush=True)
         final = onboard.terminate()
     finally:
@@ -170,7 +189,7 @@ def run_main_job(cfg: Config, config_path: str, overrides: list[str], out: Path,
         "frames_published": sent["sent"],
         "odometry_received": len(odometry),
         "frames_dropped": frames.get("dropped_queue"),
-        "frames_skipped": {k: frames.get(k) for k in ("corrupt", "wrong_size", "out_of_order", "estimator_error")},
+        "frames_skipped": {k: frames.get(k) for k in OnboardProcess.SKIP_KINDS},
         "resets": int(max(m["reset_counter"] for m in odometry)),
         "ate_rmse_m": report["ate_m"]["rmse"],
         "kitti_translation_pct": report["kitti"]["translation_pct"],
