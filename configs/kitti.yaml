@@ -25,3 +25,11 @@ tracking:
   frame_interval: 2
 submap:
   length_m: 150.0
+# Driving at 10 Hz: the near road moves tens of pixels per frame and KLT keeps only the farther
+# points, so frames track on fewer points and keyframes are made every 2 m
+# (python -m tools.bench.odometry: urban drift 0.47 % on 300 frames with these, 0.51 % with the
+# drone defaults at a third of the frame rate).
+odometry:
+  min_tracked: 40
+  min_tracked_ratio: 0.1
+  max_translation_m: 2.0

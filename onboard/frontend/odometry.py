@@ -8,8 +8,9 @@
   keyframe; no network and no stereo depth on these frames.
 - A new keyframe when the tracked points fall under ``min_tracked`` / ``min_tracked_ratio``, the
   camera moved ``max_translation_m`` / ``max_rotation_deg`` from the keyframe, or the KLT pose
-  has fewer than ``prior_pose.min_inliers`` inliers. Its pose comes from LightGlue + PnP; GICP of
-  the depth clouds when that has too few inliers; the KLT pose when both fail.
+  has fewer than ``prior_pose.min_inliers`` inliers. Its pose comes from LightGlue + PnP; when
+  that has too few inliers, the KLT pose if there is one, else GICP of the two depth clouds (last:
+  along a street GICP slides, PnP on a few points does not).
 - Loss: no pose, a pose of quality under ``min_quality``, or a jump over ``max_step_m``. The
   odometry then re-initialises at the frame (constant-velocity guess, a new keyframe) and counts
   it in ``reset_counter`` (MAVLink ODOMETRY's reset_counter).
@@ -33,7 +34,7 @@ from ..geometry.se3 import inverse, rotation_angle_deg
 from ..io.frames import StereoFrame
 from .features import AlikedExtractor, Features, LightGlueMatcher
 from .klt import KltTracker
-from .prior_pose import PriorPose, estimate_prior_pose, solve_pnp
+from .prior_pose import PriorPose, register_depth, solve_pnp
 
 
 @dataclass(frozen=True)
@@ -144,9 +145,17 @@ class StereoOdometry:
             return self._result(frame, kf.T_world_cam @ klt.T_kf_cur, klt.quality, "klt", False, klt.inliers, start,
                                 tracked)
         # a keyframe: LightGlue + PnP against the keyframe (GICP fallback), else the KLT pose, else lost
-        prior = self._keyframe_pose(frame, klt.T_kf_cur if klt_ok else T_kf_guess)
-        if prior is None or not self._acceptable(prior):
-            prior = klt if klt_ok else None
+        prior = self._keyframe_pose(frame)
+        strong = prior is not None and prior.inliers >= self.cfg.prior_pose.min_inliers and self._acceptable(prior)
+        if not strong and klt_ok:
+            prior = klt  # a PnP pose, even on few points, beats GICP along a street (GICP slides along it)
+        elif not strong:
+            gicp = self._timed("gicp", register_depth, kf.depth, self._frame_depth(frame), self.intrinsics,
+                               T_kf_guess, self.cfg.prior_pose)
+            # LightGlue's PnP on a dozen inliers or more, else GICP, else whatever PnP found
+            weak_pnp = prior
+            ordered = [weak_pnp if weak_pnp is not None and weak_pnp.inliers >= 12 else None, gicp, weak_pnp]
+            prior = next((p for p in ordered if p is not None and self._acceptable(p)), None)
         if prior is None:
             return self._reinitialise(frame, gray, guess, start)
         T_world_cam = kf.T_world_cam @ prior.T_kf_cur
@@ -212,21 +221,20 @@ class StereoOdometry:
     def _jumped(self, T_world_cam: np.ndarray) -> bool:
         return float(np.linalg.norm(T_world_cam[:3, 3] - self._last[:3, 3])) > self.cfg.odometry.max_step_m
 
-    def _keyframe_pose(self, frame: StereoFrame, T_kf_cur_start: np.ndarray) -> Optional[PriorPose]:
-        """ALIKED on this frame, LightGlue against the keyframe, PnP (GICP fallback)."""
+    def _keyframe_pose(self, frame: StereoFrame) -> Optional[PriorPose]:
+        """ALIKED on this frame, LightGlue against the keyframe, PnP (None when there is no model)."""
         kf = self._keyframe
         features = self._timed("aliked", self.extractor.extract, frame.left)
         self._pending_features = features
-        depth = self._frame_depth(frame)
+        self._frame_depth(frame)  # the keyframe-to-be needs it
         matches = self._timed("lightglue", self.matcher.match, kf.features, features)
         # keyframe feature rows -> their 3D points
         row_to_point = np.full(len(kf.features), -1)
         row_to_point[kf.feature_index] = np.arange(len(kf.feature_index))
         point = row_to_point[matches.index0]
         has_3d = point >= 0
-        return self._timed("pnp", estimate_prior_pose, kf.points[point[has_3d]],
-                           features.keypoints[matches.index1[has_3d]], self.intrinsics, kf.depth,
-                           depth, self.cfg.prior_pose, T_kf_cur_start)
+        return self._timed("pnp", solve_pnp, kf.points[point[has_3d]], features.keypoints[matches.index1[has_3d]],
+                           self.intrinsics, self.cfg.prior_pose)
 
     def _make_keyframe(self, frame: StereoFrame, gray: np.ndarray, T_world_cam: np.ndarray,
                        features: Optional[Features] = None, depth: Optional[np.ndarray] = None) -> None:
