@@ -1,0 +1,134 @@
+"""The one public render entry: Gaussians + camera -> color, depth, silhouette, and what densification needs.
+
+``render(gaussians, camera, T_world_cam)`` projects in torch (``projection.py``) and rasterizes with
+the backend: ``cpu`` (the numba tile kernel, ``cpu_kernel.py``, hand-written backward),
+``reference`` (pure torch, the test oracle) or ``cuda`` (gsplat's ``rasterization``, imported only
+when torch sees a CUDA device, never on a CPU machine, where gsplat would try to JIT-build).
+Gradients flow to every Gaussian attribute and to ``pose_delta``, a (6,) = (rho, phi) tangent
+perturbation of the camera: the camera is ``T_world_cam @ exp(pose_delta)``, so that tracking
+optimises the pose alone.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+import torch
+
+from . import cpu_kernel
+from .gaussians import GaussianMap
+from .projection import Projected, project
+from .reference import rasterize_reference
+
+
+@dataclass(frozen=True)
+class Camera:
+    """Pinhole intrinsics (px) and image size."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+
+
+@dataclass
+class RenderOutput:
+    """color (H, W, 3); depth (H, W), alpha-weighted camera z (divide by silhouette for the expected
+    depth of covered pixels); silhouette (H, W) = accumulated opacity 1 - prod(1 - alpha), the paper's
+    S(p); means2d (N, 2) screen positions with ``retain_grad()`` (after ``backward()``, the norm of
+    their ``.grad`` is the densification statistic); radii (N,) px; visible (N,) bool."""
+
+    color: torch.Tensor
+    depth: torch.Tensor
+    silhouette: torch.Tensor
+    means2d: torch.Tensor
+    radii: torch.Tensor
+    visible: torch.Tensor
+
+
+class _RasterizeCPU(torch.autograd.Function):
+    """The numba kernel as an autograd function over screen-space Gaussians."""
+
+    @staticmethod
+    def forward(ctx, means2d, conics, colors, opacities, depths, radii, background, width, height):
+        arrays = [t.detach().contiguous().numpy() for t in (means2d, conics, colors, opacities, depths)]
+        radii_np = radii.numpy()
+        order = np.argsort(arrays[4], kind="stable").astype(np.int64)
+        offsets, pairs = cpu_kernel.bin_gaussians(arrays[0], arrays[1], arrays[3], radii_np, order, width, height)
+        bg = background.detach().numpy().astype(arrays[0].dtype)
+        color, depth, final_t, last = cpu_kernel.rasterize_forward(*arrays, offsets, pairs, width, height, bg)
+        ctx.saved = (arrays, offsets, pairs, bg, final_t, last, width, height)
+        silhouette = 1 - final_t
+        return torch.from_numpy(color), torch.from_numpy(depth), torch.from_numpy(silhouette)
+
+    @staticmethod
+    def backward(ctx, grad_color, grad_depth, grad_silhouette):
+        arrays, offsets, pairs, bg, final_t, last, width, height = ctx.saved
+        dtype = arrays[0].dtype
+        grads = [g.contiguous().numpy().astype(dtype, copy=False) for g in (grad_color, grad_depth, grad_silhouette)]
+        per_pair = cpu_kernel.rasterize_backward(*arrays, offsets, pairs, width, height, bg, final_t, last, *grads)
+        per_g = torch.from_numpy(cpu_kernel.reduce_pairs(per_pair, pairs, arrays[0].shape[0]))
+        return per_g[:, 0:2], per_g[:, 2:5], per_g[:, 5:8], per_g[:, 8], per_g[:, 9], None, None, None, None
+
+
+def _rasterize_cuda(gaussians: GaussianMap, camera: Camera, T_world_cam, pose_delta, background):
+    """gsplat on CUDA (unverified on this project's machines: none has a GPU)."""
+    from gsplat import rasterization  # imported here only: a CPU machine never loads gsplat
+
+    from .projection import camera_from_world
+
+    viewmat = camera_from_world(T_world_cam, pose_delta)[None]
+    K = torch.tensor([[camera.fx, 0, camera.cx], [0, camera.fy, camera.cy], [0, 0, 1]], dtype=viewmat.dtype,
+                     device=viewmat.device)[None]
+    colors, alphas, meta = rasterization(gaussians.means, gaussians.rotations, gaussians.scales,
+                                         gaussians.opacities, gaussians.colors, viewmat, K, camera.width,
+                                         camera.height, render_mode="RGB+ED", backgrounds=background[None],
+                                         packed=False)
+    silhouette = alphas[0, ..., 0]
+    means2d = meta["means2d"]
+    means2d.retain_grad()
+    return RenderOutput(colors[0, ..., :3], colors[0, ..., 3] * silhouette, silhouette, means2d[0],
+                        meta["radii"][0], meta["radii"][0] > 0)
+
+
+def render(gaussians: GaussianMap, camera: Camera, T_world_cam, pose_delta: Optional[torch.Tensor] = None,
+           background=(0.0, 0.0, 0.0), backend: str = "auto", threads: int = 0) -> RenderOutput:
+    """Render ``gaussians`` seen from ``T_world_cam @ exp(pose_delta)`` (T_world_cam (4, 4), OpenCV axes).
+
+    backend: ``auto`` (cuda when the map is on a CUDA device, else cpu), ``cpu``, ``reference``, ``cuda``.
+    threads: numba threads for ``cpu`` (0 = all). An empty map, or a camera that sees no Gaussian,
+    renders the background with zero depth and silhouette. NaN or infinite attributes raise.
+    """
+    gaussians.check_finite()
+    dtype = gaussians.means.dtype
+    T = torch.as_tensor(T_world_cam, dtype=dtype)
+    if T.shape != (4, 4) or not torch.isfinite(T).all():
+        raise ValueError("T_world_cam must be a finite (4, 4) pose")
+    if camera.width <= 0 or camera.height <= 0:
+        raise ValueError(f"image size must be positive, got {camera.width}x{camera.height}")
+    bg = torch.as_tensor(background, dtype=dtype).reshape(3)
+    if backend == "auto":
+        backend = "cuda" if gaussians.means.is_cuda else "cpu"
+    if backend == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError("backend 'cuda' needs a CUDA device (torch.cuda.is_available() is False)")
+        return _rasterize_cuda(gaussians, camera, T, pose_delta, bg.to(gaussians.means.device))
+    if backend not in ("cpu", "reference"):
+        raise ValueError(f"unknown backend {backend!r}; expected auto, cpu, reference or cuda")
+    proj: Projected = project(gaussians, camera.fx, camera.fy, camera.cx, camera.cy, camera.width, camera.height,
+                              T, pose_delta)
+    means2d = proj.means2d
+    if means2d.requires_grad:
+        means2d.retain_grad()
+    args = (means2d, proj.conics, gaussians.colors, gaussians.opacities, proj.depths, proj.radii)
+    if backend == "reference":
+        color, depth, silhouette = rasterize_reference(*args, camera.width, camera.height, bg)
+    else:
+        if threads:
+            cpu_kernel.set_threads(threads)
+        color, depth, silhouette = _RasterizeCPU.apply(*args, bg, camera.width, camera.height)
+    return RenderOutput(color, depth, silhouette, means2d, proj.radii, proj.visible)

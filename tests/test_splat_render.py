@@ -1,0 +1,154 @@
+"""The Gaussian renderer: kernel vs the pure-torch reference, gradcheck, optimisation sanity, bad input."""
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from onboard.geometry.se3 import make_pose, so3_exp
+from onboard.splat import Camera, GaussianMap, render
+
+CAM = Camera(60.0, 60.0, 23.5, 17.5, 48, 36)  # 3 x 3 tiles, the last ones partial
+
+
+def _scene(n=6, seed=0, isotropic=False, dtype=torch.float64, opaque=False):
+    g = torch.Generator().manual_seed(seed)
+    means = torch.cat([(torch.rand(n, 2, generator=g, dtype=dtype) - 0.5) * 1.2,
+                       2.0 + torch.rand(n, 1, generator=g, dtype=dtype)], dim=1)
+    scales = 0.08 + 0.1 * torch.rand(n, 1 if isotropic else 3, generator=g, dtype=dtype)
+    quats = torch.randn(n, 4, generator=g, dtype=dtype)
+    colors = torch.rand(n, 3, generator=g, dtype=dtype)
+    opacities = (0.95 if opaque else 0.3) + (0.0 if opaque else 0.5) * torch.rand(n, generator=g, dtype=dtype)
+    return GaussianMap.create(means, scales, colors, opacities, quats=quats, isotropic=isotropic, dtype=dtype)
+
+
+def _render_all(gm, backend, pose_delta=None, bg=(0.2, 0.3, 0.4), cam=CAM):
+    out = render(gm, cam, torch.eye(4, dtype=gm.means.dtype), pose_delta=pose_delta, background=bg, backend=backend)
+    return out.color, out.depth, out.silhouette
+
+
+@pytest.mark.parametrize("isotropic", [False, True])
+def test_kernel_matches_reference_images_and_gradients(isotropic):
+    gm = _scene(12, isotropic=isotropic)
+    w = [torch.rand(s, dtype=torch.float64) for s in [(36, 48, 3), (36, 48), (36, 48)]]
+    results = {}
+    for backend in ("reference", "cpu"):
+        for p in gm.parameters().values():
+            p.grad = None
+        outs = _render_all(gm, backend)
+        loss = sum((o * wi).sum() for o, wi in zip(outs, w))
+        loss.backward()
+        grads = [p.grad.clone() if p.grad is not None else torch.zeros_like(p) for p in gm.parameters().values()]
+        results[backend] = ([o.detach() for o in outs], grads)
+    for a, b in zip(results["reference"][0], results["cpu"][0]):
+        torch.testing.assert_close(a, b, atol=1e-10, rtol=1e-9)
+    for a, b in zip(results["reference"][1], results["cpu"][1]):
+        torch.testing.assert_close(a, b, atol=1e-9, rtol=1e-7)
+
+
+def _gradcheck_inputs(gm, names):
+    return [getattr(gm, n) for n in names]
+
+
+@pytest.mark.parametrize("isotropic,opaque", [(False, False), (True, False), (False, True)])
+def test_gradcheck_every_input_through_the_cpu_kernel(isotropic, opaque):
+    gm = _scene(5 if not opaque else 6, seed=3, isotropic=isotropic, opaque=opaque)
+    if opaque:  # stack them on one line of sight: transmittance under 1e-4 stops the pixels early
+        with torch.no_grad():
+            gm.means[:, :2] = gm.means[:, :2] * 0.05
+    names = ["means", "log_scales", "colors", "logit_opacities"] + ([] if isotropic else ["quats"])
+    delta = torch.zeros(6, dtype=torch.float64, requires_grad=True)
+    w = [torch.rand(s, dtype=torch.float64, generator=torch.Generator().manual_seed(7)) for s in
+         [(36, 48, 3), (36, 48), (36, 48)]]
+
+    def f(*params):
+        for name, p in zip(names, params[:-1]):
+            setattr(gm, name, p)
+        outs = _render_all(gm, "cpu", pose_delta=params[-1])
+        return sum((o * wi).sum() for o, wi in zip(outs, w))
+
+    inputs = [getattr(gm, n).detach().clone().requires_grad_(True) for n in names] + [delta]
+    assert torch.autograd.gradcheck(f, inputs, eps=1e-6, atol=1e-5, rtol=1e-4)
+
+
+def test_early_termination_fires_on_opaque_stacks():
+    gm = _scene(6, seed=3, opaque=True)
+    with torch.no_grad():
+        gm.means[:, :2] = 0.0
+    color, depth, sil = _render_all(gm, "cpu")
+    left = 1 - sil[17, 23]  # transmittance left at the pixel under the stack
+    # six Gaussians of opacity ~0.95 would leave ~1e-8; the pixel stopped before falling under 1e-4
+    assert 1e-4 <= left < 1e-3
+    for a, b in zip((color, depth, sil), _render_all(gm, "reference")):
+        torch.testing.assert_close(a, b)
+
+
+def test_empty_map_and_camera_behind_everything_render_the_background():
+    gm = _scene(4)
+    empty = gm.select(torch.zeros(4, dtype=torch.bool))
+    for m, T in ((empty, torch.eye(4, dtype=torch.float64)),
+                 (gm, torch.as_tensor(make_pose(so3_exp([0, math.pi, 0]), [0, 0, 0])))):
+        out = render(m, CAM, T, background=(0.1, 0.2, 0.3))
+        torch.testing.assert_close(out.color, torch.tensor([0.1, 0.2, 0.3], dtype=torch.float64).expand(36, 48, 3))
+        assert out.silhouette.abs().max() == 0 and out.depth.abs().max() == 0
+
+
+def test_nan_attributes_and_bad_scales_are_clear_errors():
+    gm = _scene(4)
+    with torch.no_grad():
+        gm.means[1, 0] = float("nan")
+    with pytest.raises(ValueError, match="means holds 1 non-finite"):
+        render(gm, CAM, torch.eye(4))
+    with pytest.raises(ValueError, match="scales must be finite and > 0"):
+        GaussianMap.create(torch.zeros(2, 3), torch.tensor([0.1, 0.0]), torch.zeros(2, 3), torch.full((2,), 0.5))
+    with pytest.raises(ValueError, match="opacities"):
+        GaussianMap.create(torch.zeros(1, 3), torch.tensor([0.1]), torch.zeros(1, 3), torch.tensor([1.0]))
+
+
+def test_fitting_gaussians_to_a_rendered_target_raises_psnr():
+    torch.manual_seed(0)
+    target_map = _scene(30, seed=1, dtype=torch.float32)
+    with torch.no_grad():
+        target = _render_all(target_map, "cpu")[0]
+    fit = _scene(30, seed=2, dtype=torch.float32)
+    opt = fit.optimizer({"means": 0.01, "log_scales": 0.02, "quats": 0.02, "colors": 0.05, "logit_opacities": 0.05})
+    psnr = []
+    for _ in range(150):
+        opt.zero_grad()
+        color = _render_all(fit, "cpu")[0]
+        loss = ((color - target) ** 2).mean()
+        loss.backward()
+        opt.step()
+        psnr.append(float(-10 * torch.log10(loss.detach())))
+    assert psnr[0] < 20 and psnr[-1] > 28, (psnr[0], psnr[-1])
+
+
+def test_a_perturbed_pose_is_recovered_from_renders_of_a_fixed_map():
+    gm = _scene(80, seed=4, dtype=torch.float64)
+    cam = Camera(120.0, 120.0, 47.5, 35.5, 96, 72)
+    for p in gm.parameters().values():
+        p.requires_grad_(False)
+    with torch.no_grad():
+        target = render(gm, cam, torch.eye(4, dtype=torch.float64), background=(0.2, 0.3, 0.4))
+    truth = torch.tensor(make_pose(so3_exp(np.radians([1.2, -1.0, 1.0])), [0.03, -0.03, 0.03]))
+    estimate = truth.clone()  # start 5 cm / 2 degrees off the camera that rendered the target
+    delta = torch.zeros(6, dtype=torch.float64, requires_grad=True)
+    opt = torch.optim.Adam([delta], lr=2e-3)
+    for step in range(300):
+        opt.zero_grad()
+        out = render(gm, cam, estimate, pose_delta=delta, background=(0.2, 0.3, 0.4))
+        loss = (out.color - target.color).abs().mean() + 0.2 * (out.depth - target.depth).abs().mean()
+        loss.backward()
+        opt.step()
+        if step % 50 == 49:  # fold the tangent step into the pose (as the tracker will)
+            from onboard.splat.projection import se3_exp
+            with torch.no_grad():
+                estimate = estimate @ se3_exp(delta)
+                delta.zero_()
+            opt = torch.optim.Adam([delta], lr=1e-3)
+    from onboard.splat.projection import se3_exp
+    with torch.no_grad():
+        final = estimate @ se3_exp(delta)
+    err_t = float(final[:3, 3].norm())
+    err_r = math.degrees(math.acos(max(-1.0, min(1.0, (float(torch.trace(final[:3, :3])) - 1) / 2))))
+    assert err_t < 0.005 and err_r < 0.1, (err_t, err_r)
