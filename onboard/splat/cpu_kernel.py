@@ -11,8 +11,10 @@ the ellipse where its alpha reaches 1/255 enters (exact for each opacity and ori
 tighter than the box); lists are in depth order (one global argsort, then a
 counting sort into tiles).
 
-Per tile, the loop runs over its Gaussians front to back and, inside, over the tile's 256 pixels,
-so each Gaussian's parameters are loaded once per tile. Same rules as ``reference.py``.
+Per tile, the loop runs over its Gaussians front to back and, inside, over the rows of the tile,
+visiting in each row only the columns inside the Gaussian's alpha >= 1/255 ellipse (solved per
+row), so no pixel pays an exponential for a Gaussian that cannot reach it. Same rules as
+``reference.py``.
 """
 
 from __future__ import annotations
@@ -91,10 +93,24 @@ def bin_gaussians(means2d, conics, opacities, radii, order, width, height):
     return offsets, pairs
 
 
-@njit(parallel=True, cache=True)
+@njit(cache=True, inline="always")
+def _row_span(u, v, a, b, c, limit, y, x0):
+    """Columns [lo, hi] (inclusive) of row y of the tile starting at x0 where d^T conic d <= limit
+    (widened by 1e-3 px: the alpha test inside decides at the border); lo > hi when none."""
+    dy = y - v
+    disc = (b * dy) ** 2 - a * (c * dy * dy - limit)
+    if disc < 0.0:
+        return 1, 0
+    root = np.sqrt(disc)
+    lo = int(np.ceil(u + (-b * dy - root) / a - 1e-3))
+    hi = int(np.floor(u + (-b * dy + root) / a + 1e-3))
+    return max(lo, x0), min(hi, x0 + TILE - 1)
+
+
+@njit(parallel=True, cache=True, fastmath=True)
 def rasterize_forward(means2d, conics, colors, opacities, depths, offsets, pairs, width, height, background):
     """-> color (H, W, 3), depth (H, W), final transmittance (H, W), last contributing pair (H, W) int32
-    (-1: none)."""
+    (-1: none). Each Gaussian visits only the pixels of its alpha >= 1/255 ellipse, row by row."""
     dtype = means2d.dtype
     tiles_x = (width + TILE - 1) // TILE
     n_tiles = offsets.shape[0] - 1
@@ -105,18 +121,15 @@ def rasterize_forward(means2d, conics, colors, opacities, depths, offsets, pairs
     for tile in prange(n_tiles):
         x0 = (tile % tiles_x) * TILE
         y0 = (tile // tiles_x) * TILE
+        x_end = min(x0 + TILE, width)
+        y_end = min(y0 + TILE, height)
         n = TILE * TILE
         T = np.ones(n, dtype)
         C = np.zeros((n, 3), dtype)
         D = np.zeros(n, dtype)
         last = np.full(n, -1, np.int32)
         done = np.zeros(n, np.bool_)
-        for p in range(n):
-            if x0 + p % TILE >= width or y0 + p // TILE >= height:
-                done[p] = True
-        remaining = 0
-        for p in range(n):
-            remaining += not done[p]
+        remaining = (x_end - x0) * (y_end - y0)
         for k in range(offsets[tile], offsets[tile + 1]):
             if remaining == 0:
                 break
@@ -124,33 +137,37 @@ def rasterize_forward(means2d, conics, colors, opacities, depths, offsets, pairs
             u, v = means2d[g, 0], means2d[g, 1]
             a, b, c = conics[g, 0], conics[g, 1], conics[g, 2]
             o = opacities[g]
+            limit = 2.0 * np.log(255.0 * o)
             cr, cg, cb, z = colors[g, 0], colors[g, 1], colors[g, 2], depths[g]
-            for p in range(n):
-                if done[p]:
-                    continue
-                dx = x0 + p % TILE - u
-                dy = y0 + p // TILE - v
-                power = -0.5 * (a * dx * dx + c * dy * dy) - b * dx * dy
-                if power > 0:
-                    continue
-                alpha = min(ALPHA_MAX, o * np.exp(power))
-                if alpha < ALPHA_MIN:
-                    continue
-                test_t = T[p] * (1 - alpha)
-                if test_t < T_MIN:
-                    done[p] = True
-                    remaining -= 1
-                    continue
-                w = alpha * T[p]
-                C[p, 0] += w * cr
-                C[p, 1] += w * cg
-                C[p, 2] += w * cb
-                D[p] += w * z
-                T[p] = test_t
-                last[p] = k
-        for p in range(n):
-            x, y = x0 + p % TILE, y0 + p // TILE
-            if x < width and y < height:
+            for y in range(y0, y_end):
+                lo, hi = _row_span(u, v, a, b, c, limit, y, x0)
+                dy = y - v
+                for x in range(lo, min(hi + 1, x_end)):
+                    p = (y - y0) * TILE + (x - x0)
+                    if done[p]:
+                        continue
+                    dx = x - u
+                    power = -0.5 * (a * dx * dx + c * dy * dy) - b * dx * dy
+                    if power > 0:
+                        continue
+                    alpha = min(ALPHA_MAX, o * np.exp(power))
+                    if alpha < ALPHA_MIN:
+                        continue
+                    test_t = T[p] * (1 - alpha)
+                    if test_t < T_MIN:
+                        done[p] = True
+                        remaining -= 1
+                        continue
+                    w = alpha * T[p]
+                    C[p, 0] += w * cr
+                    C[p, 1] += w * cg
+                    C[p, 2] += w * cb
+                    D[p] += w * z
+                    T[p] = test_t
+                    last[p] = k
+        for y in range(y0, y_end):
+            for x in range(x0, x_end):
+                p = (y - y0) * TILE + (x - x0)
                 out_color[y, x, 0] = C[p, 0] + T[p] * background[0]
                 out_color[y, x, 1] = C[p, 1] + T[p] * background[1]
                 out_color[y, x, 2] = C[p, 2] + T[p] * background[2]
@@ -160,10 +177,11 @@ def rasterize_forward(means2d, conics, colors, opacities, depths, offsets, pairs
     return out_color, out_depth, out_t, out_last
 
 
-@njit(parallel=True, cache=True)
+@njit(parallel=True, cache=True, fastmath=True)
 def rasterize_backward(means2d, conics, colors, opacities, depths, offsets, pairs, width, height, background,
                        final_t, last, grad_color, grad_depth, grad_silhouette):
-    """Gradient of each (tile, Gaussian) pair -> (P, 10): du, dv, da, db, dc, dcolor (3), dopacity, ddepth."""
+    """Gradient of each (tile, Gaussian) pair -> (P, 10): du, dv, da, db, dc, dcolor (3), dopacity, ddepth.
+    Back to front over the pixels each Gaussian reached in the forward (same ellipse rows)."""
     dtype = means2d.dtype
     tiles_x = (width + TILE - 1) // TILE
     n_tiles = offsets.shape[0] - 1
@@ -171,6 +189,8 @@ def rasterize_backward(means2d, conics, colors, opacities, depths, offsets, pair
     for tile in prange(n_tiles):
         x0 = (tile % tiles_x) * TILE
         y0 = (tile // tiles_x) * TILE
+        x_end = min(x0 + TILE, width)
+        y_end = min(y0 + TILE, height)
         n = TILE * TILE
         T = np.zeros(n, dtype)
         Tn = np.zeros(n, dtype)
@@ -181,9 +201,9 @@ def rasterize_backward(means2d, conics, colors, opacities, depths, offsets, pair
         gs = np.zeros(n, dtype)
         lastp = np.full(n, -1, np.int64)
         tile_last = -1
-        for p in range(n):
-            x, y = x0 + p % TILE, y0 + p // TILE
-            if x < width and y < height:
+        for y in range(y0, y_end):
+            for x in range(x0, x_end):
+                p = (y - y0) * TILE + (x - x0)
                 T[p] = final_t[y, x]
                 Tn[p] = final_t[y, x]
                 Sc[p, 0] = T[p] * background[0]
@@ -199,46 +219,50 @@ def rasterize_backward(means2d, conics, colors, opacities, depths, offsets, pair
             u, v = means2d[g, 0], means2d[g, 1]
             a, b, c = conics[g, 0], conics[g, 1], conics[g, 2]
             o = opacities[g]
+            limit = 2.0 * np.log(255.0 * o)
             cr, cg, cb, z = colors[g, 0], colors[g, 1], colors[g, 2], depths[g]
             du = dv = da = db = dc = dr = dgg = dbb = do = dz = 0.0
-            for p in range(n):
-                if k > lastp[p]:
-                    continue
-                dx = x0 + p % TILE - u
-                dy = y0 + p // TILE - v
-                power = -0.5 * (a * dx * dx + c * dy * dy) - b * dx * dy
-                if power > 0:
-                    continue
-                G = np.exp(power)
-                raw = o * G
-                alpha = min(ALPHA_MAX, raw)
-                if alpha < ALPHA_MIN:
-                    continue
-                one_minus = 1 - alpha
-                T[p] = T[p] / one_minus  # transmittance before this Gaussian
-                w = alpha * T[p]
-                dr += gc[p, 0] * w
-                dgg += gc[p, 1] * w
-                dbb += gc[p, 2] * w
-                dz += gd[p] * w
-                dalpha = (gc[p, 0] * (T[p] * cr - Sc[p, 0] / one_minus)
-                          + gc[p, 1] * (T[p] * cg - Sc[p, 1] / one_minus)
-                          + gc[p, 2] * (T[p] * cb - Sc[p, 2] / one_minus)
-                          + gd[p] * (T[p] * z - Sd[p] / one_minus)
-                          + gs[p] * Tn[p] / one_minus)
-                Sc[p, 0] += w * cr
-                Sc[p, 1] += w * cg
-                Sc[p, 2] += w * cb
-                Sd[p] += w * z
-                if raw < ALPHA_MAX:
-                    do += dalpha * G
-                    dpower = dalpha * raw
-                    # power = -0.5 (a dx^2 + c dy^2) - b dx dy, with dx = px - u
-                    du += dpower * (a * dx + b * dy)
-                    dv += dpower * (b * dx + c * dy)
-                    da += dpower * (-0.5 * dx * dx)
-                    db += dpower * (-dx * dy)
-                    dc += dpower * (-0.5 * dy * dy)
+            for y in range(y0, y_end):
+                lo, hi = _row_span(u, v, a, b, c, limit, y, x0)
+                dy = y - v
+                for x in range(lo, min(hi + 1, x_end)):
+                    p = (y - y0) * TILE + (x - x0)
+                    if k > lastp[p]:
+                        continue
+                    dx = x - u
+                    power = -0.5 * (a * dx * dx + c * dy * dy) - b * dx * dy
+                    if power > 0:
+                        continue
+                    G = np.exp(power)
+                    raw = o * G
+                    alpha = min(ALPHA_MAX, raw)
+                    if alpha < ALPHA_MIN:
+                        continue
+                    one_minus = 1 - alpha
+                    T[p] = T[p] / one_minus  # transmittance before this Gaussian
+                    w = alpha * T[p]
+                    dr += gc[p, 0] * w
+                    dgg += gc[p, 1] * w
+                    dbb += gc[p, 2] * w
+                    dz += gd[p] * w
+                    dalpha = (gc[p, 0] * (T[p] * cr - Sc[p, 0] / one_minus)
+                              + gc[p, 1] * (T[p] * cg - Sc[p, 1] / one_minus)
+                              + gc[p, 2] * (T[p] * cb - Sc[p, 2] / one_minus)
+                              + gd[p] * (T[p] * z - Sd[p] / one_minus)
+                              + gs[p] * Tn[p] / one_minus)
+                    Sc[p, 0] += w * cr
+                    Sc[p, 1] += w * cg
+                    Sc[p, 2] += w * cb
+                    Sd[p] += w * z
+                    if raw < ALPHA_MAX:
+                        do += dalpha * G
+                        dpower = dalpha * raw
+                        # power = -0.5 (a dx^2 + c dy^2) - b dx dy, with dx = px - u
+                        du += dpower * (a * dx + b * dy)
+                        dv += dpower * (b * dx + c * dy)
+                        da += dpower * (-0.5 * dx * dx)
+                        db += dpower * (-dx * dy)
+                        dc += dpower * (-0.5 * dy * dy)
             out[k, 0], out[k, 1], out[k, 2], out[k, 3], out[k, 4] = du, dv, da, db, dc
             out[k, 5], out[k, 6], out[k, 7], out[k, 8], out[k, 9] = dr, dgg, dbb, do, dz
     return out

@@ -1,0 +1,102 @@
+"""Gaussian rasterizer speed on CPU: forward + backward of color + depth + silhouette (2 threads),
+the pure-torch reference in the same run, first-call (JIT) time, workspace memory, 1 -> 2 threads.
+
+Scenes: N Gaussians (anisotropic, random orientations) filling the view of a camera at 2-12 m,
+sized so that the image is covered several times over (a mapping-like workload).
+
+    python -m tools.bench.splat [--quick]
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+import torch
+
+from onboard.splat import Camera, GaussianMap, render
+from onboard.splat import cpu_kernel
+
+COLD_START = ("import time; t = time.perf_counter(); from tools.bench.splat import scene, step; "
+              "g, c = scene(200, 64, 48); step(g, c, 'cpu'); print(time.perf_counter() - t)")
+CASES = [((320, 240), 20_000), ((320, 240), 100_000), ((640, 480), 200_000), ((620, 188), 100_000)]
+TARGET_MS = {0: 25, 1: 60, 2: 200, 3: 80}
+
+
+def scene(n: int, width: int, height: int, seed: int = 0) -> tuple[GaussianMap, Camera]:
+    f = 0.8 * width
+    cam = Camera(f, f, width / 2 - 0.5, height / 2 - 0.5, width, height)
+    g = torch.Generator().manual_seed(seed)
+    z = 2 + 10 * torch.rand(n, generator=g)
+    x = (torch.rand(n, generator=g) - 0.5) * width / f * z * 1.1
+    y = (torch.rand(n, generator=g) - 0.5) * height / f * z * 1.1
+    # about 4 px sigma at the median depth: each pixel sees tens of Gaussians
+    scales = (0.004 + 0.006 * torch.rand(n, 3, generator=g)) * z[:, None] * (20_000 / n) ** 0.5 * (width / 320)
+    gm = GaussianMap.create(torch.stack([x, y, z], 1), scales, torch.rand(n, 3, generator=g),
+                            0.2 + 0.7 * torch.rand(n, generator=g), quats=torch.randn(n, 4, generator=g))
+    return gm, cam
+
+
+def step(gm: GaussianMap, cam: Camera, backend: str) -> None:
+    out = render(gm, cam, torch.eye(4), background=(0.0, 0.0, 0.0), backend=backend)
+    loss = out.color.sum() + out.depth.sum() + out.silhouette.sum()
+    loss.backward()
+
+
+def timed(fn, repeats: int) -> float:
+    fn()
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return 1e3 * float(np.median(ts))
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--quick", action="store_true", help="first case only")
+    a = p.parse_args(argv)
+    torch.set_num_threads(2)
+    cpu_kernel.set_threads(2)
+    cold = subprocess.run([sys.executable, "-c", COLD_START], capture_output=True, text=True, check=True,
+                          env={**os.environ, "NUMBA_CACHE_DIR": tempfile.mkdtemp(prefix="lsg-numba-")})
+    t0 = time.perf_counter()
+    gm, cam = scene(200, 64, 48)
+    step(gm, cam, "cpu")
+    warm_s = time.perf_counter() - t0
+    print(f"first call: {float(cold.stdout):.1f} s with an empty numba cache (compile), {warm_s:.1f} s from the "
+          f"cache\n")
+    print("| case | target | cpu kernel, 2 threads | 1 thread | pure torch | torch / kernel | pairs | workspace |")
+    print("|---|---|---|---|---|---|---|---|")
+    for i, ((w, h), n) in enumerate(CASES[:1] if a.quick else CASES):
+        gm, cam = scene(n, w, h)
+        cpu_kernel.set_threads(2)
+        kernel_ms = timed(lambda: step(gm, cam, "cpu"), 5)
+        cpu_kernel.set_threads(1)
+        one_ms = timed(lambda: step(gm, cam, "cpu"), 3)
+        cpu_kernel.set_threads(2)
+        torch_ms = timed(lambda: step(gm, cam, "reference"), 1) if i == 0 else float("nan")
+        with torch.no_grad():
+            from onboard.splat.projection import project
+
+            pr = project(gm, cam.fx, cam.fy, cam.cx, cam.cy, w, h, torch.eye(4))
+            order = np.argsort(pr.depths.numpy(), kind="stable")
+            _, pairs = cpu_kernel.bin_gaussians(pr.means2d.numpy(), pr.conics.numpy(), gm.opacities.numpy(),
+                                                pr.radii.numpy(), order, w, h)
+        # per-pair gradient slots + pair list + per-pixel state of forward/backward
+        workspace_mb = (pairs.size * (cpu_kernel.PAIR_GRADS * 4 + 4) + w * h * (3 * 4 + 4 + 4 + 4)) / 1e6
+        ratio = torch_ms / kernel_ms
+        torch_txt = "not run (minutes)" if np.isnan(torch_ms) else f"{torch_ms:.0f} ms"
+        ratio_txt = "" if np.isnan(ratio) else f"{ratio:.1f}x"
+        print(f"| {w}x{h}, {n // 1000}k | <= {TARGET_MS[i]} ms | {kernel_ms:.0f} ms | {one_ms:.0f} ms "
+              f"({one_ms / kernel_ms:.2f}x) | {torch_txt} | {ratio_txt} | {pairs.size / 1e6:.2f} M | "
+              f"{workspace_mb:.0f} MB |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
