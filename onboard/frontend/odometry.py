@@ -6,11 +6,14 @@
 - Frames between keyframes: the keyframe's 3D points are tracked frame to frame by KLT (the search
   starts at their projection under a constant-velocity guess) and the pose is PnP against the
   keyframe; no network and no stereo depth on these frames.
-- A new keyframe when the tracked points fall under ``min_tracked`` / ``min_tracked_ratio``, the
-  camera moved ``max_translation_m`` / ``max_rotation_deg`` from the keyframe, or the KLT pose
-  has fewer than ``prior_pose.min_inliers`` inliers. Its pose comes from LightGlue + PnP; when
-  that has too few inliers, the KLT pose if there is one, else GICP of the two depth clouds (last:
-  along a street GICP slides, PnP on a few points does not).
+- A new keyframe when the tracked points fall under ``min_tracked`` / ``min_tracked_ratio``, or
+  the camera moved ``max_translation_m`` / ``max_rotation_deg`` from the keyframe. With
+  ``async_keyframes`` (default) the frame's KLT pose goes out at once and the keyframe is built in
+  a background thread (posed by LightGlue + PnP when that is strong and agrees); later frames keep
+  tracking the old keyframe until it is ready. When the KLT pose itself is weak (fewer than
+  ``prior_pose.min_inliers`` inliers) the keyframe is made at once: LightGlue + PnP, else the KLT
+  pose if there is one, else GICP of the two depth clouds (last: along a street GICP slides, PnP
+  on a few points does not).
 - Loss: no pose, a pose of quality under ``min_quality``, or a jump over ``max_step_m``. The
   odometry then re-initialises at the frame (constant-velocity guess, a new keyframe) and counts
   it in ``reset_counter`` (MAVLink ODOMETRY's reset_counter).
@@ -21,7 +24,9 @@ first frame's camera unless ``initial_pose`` says otherwise.
 
 from __future__ import annotations
 
+import threading
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Optional
 
@@ -31,6 +36,7 @@ from ..config import Config
 from ..depth.stereo import StereoDepth, make_stereo_depth, to_gray
 from ..geometry.camera import StereoCalibration
 from ..geometry.se3 import inverse, rotation_angle_deg
+from ..io.errors import log
 from ..io.frames import StereoFrame
 from .features import AlikedExtractor, Features, LightGlueMatcher
 from .klt import KltTracker
@@ -124,8 +130,10 @@ class StereoOdometry:
         self._track: Optional[_Track] = None
         self._last: Optional[np.ndarray] = None  # T_world_cam of the previous frame
         self._velocity = np.eye(4)  # T_prev_cur of the last step (constant-velocity guess)
-        self._pending_features: Optional[Features] = None  # computed for a keyframe-to-be
         self._pending_depth: Optional[np.ndarray] = None  # this frame's depth, once computed
+        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="odometry-keyframe")
+        self._background: Optional[Future] = None  # a keyframe being built (async_keyframes)
+        self._stats_lock = threading.Lock()
 
     # -- public -------------------------------------------------------------------------------
     def process(self, frame: StereoFrame) -> OdometryResult:
@@ -136,41 +144,95 @@ class StereoOdometry:
         if self._keyframe is None:
             self._make_keyframe(frame, gray, self.initial_pose)
             return self._result(frame, self.initial_pose, 1.0, "init", True, len(self._keyframe.points), start)
+        self._adopt_background_keyframe(wait=False)
         kf = self._keyframe
         guess = self._last @ self._velocity
-        T_kf_guess = inverse(kf.T_world_cam) @ guess
-        klt, tracked = self._track_frame(gray, T_kf_guess)
+        klt, tracked = self._track_frame(gray, inverse(kf.T_world_cam) @ guess)
         klt_ok = klt is not None and self._acceptable(klt)
-        if klt_ok and klt.inliers >= self.cfg.prior_pose.min_inliers and not self._needs_keyframe(klt.T_kf_cur, tracked):
-            return self._result(frame, kf.T_world_cam @ klt.T_kf_cur, klt.quality, "klt", False, klt.inliers, start,
-                                tracked)
-        # a keyframe: LightGlue + PnP against the keyframe (GICP fallback), else the KLT pose, else lost
-        prior = self._keyframe_pose(frame)
-        strong = prior is not None and prior.inliers >= self.cfg.prior_pose.min_inliers and self._acceptable(prior)
-        if not strong and klt_ok:
-            prior = klt  # a PnP pose, even on few points, beats GICP along a street (GICP slides along it)
-        elif not strong:
-            gicp = self._timed("gicp", register_depth, kf.depth, self._frame_depth(frame), self.intrinsics,
-                               T_kf_guess, self.cfg.prior_pose)
-            # LightGlue's PnP on a dozen inliers or more, else GICP, else whatever PnP found
-            weak_pnp = prior
-            ordered = [weak_pnp if weak_pnp is not None and weak_pnp.inliers >= 12 else None, gicp, weak_pnp]
-            prior = next((p for p in ordered if p is not None and self._acceptable(p)), None)
-        if prior is None:
+        klt_pose = kf.T_world_cam @ klt.T_kf_cur if klt_ok else None
+        if klt_ok and klt.inliers >= self.cfg.prior_pose.min_inliers:
+            if not self._needs_keyframe(klt.T_kf_cur, tracked):
+                return self._result(frame, klt_pose, klt.quality, "klt", False, klt.inliers, start, tracked)
+            if self.cfg.odometry.async_keyframes:
+                # the KLT pose goes out now; the keyframe (ALIKED, depth, LightGlue) is built in the background
+                if self._background is None:
+                    self._background = self._executor.submit(self._background_keyframe, frame, gray, kf, klt_pose)
+                    return self._result(frame, klt_pose, klt.quality, "klt", True, klt.inliers, start, tracked)
+                if tracked < self.cfg.odometry.min_tracked:
+                    self._adopt_background_keyframe(wait=True)  # frames outran the worker: let it finish first
+                return self._result(frame, klt_pose, klt.quality, "klt", False, klt.inliers, start, tracked)
+        # a keyframe now: LightGlue + PnP against the keyframe, else the KLT pose, else GICP, else lost
+        if self._adopt_background_keyframe(wait=True):
+            kf = self._keyframe
+        features = self._timed("aliked", self.extractor.extract, frame.left)
+        depth = self._frame_depth(frame)
+        candidates = []  # (T_world_cam, PriorPose) in order of preference
+        lg = self._lightglue_pnp(kf, features)
+        if lg is not None and lg.inliers >= self.cfg.prior_pose.min_inliers:
+            candidates.append((kf.T_world_cam @ lg.T_kf_cur, lg))
+        if klt_ok:
+            candidates.append((klt_pose, klt))  # PnP on few points beats GICP along a street (GICP slides)
+        if lg is not None and lg.inliers >= 12:
+            candidates.append((kf.T_world_cam @ lg.T_kf_cur, lg))
+        gicp = self._timed("gicp", register_depth, kf.depth, depth, self.intrinsics, inverse(kf.T_world_cam) @ guess,
+                           self.cfg.prior_pose) if not candidates else None
+        if gicp is not None:
+            candidates.append((kf.T_world_cam @ gicp.T_kf_cur, gicp))
+        if lg is not None:
+            candidates.append((kf.T_world_cam @ lg.T_kf_cur, lg))
+        chosen = next(((T, p) for T, p in candidates if p.quality >= self.cfg.odometry.min_quality
+                       and not self._jumped(T)), None)
+        if chosen is None:
             return self._reinitialise(frame, gray, guess, start)
-        T_world_cam = kf.T_world_cam @ prior.T_kf_cur
-        method = "keyframe" if prior is not klt else "klt"
+        T_world_cam, prior = chosen
         self.stats.gicp += prior.method == "gicp"
-        self._make_keyframe(frame, gray, T_world_cam, features=self._pending_features, depth=self._pending_depth)
-        return self._result(frame, T_world_cam, prior.quality, method if prior.method == "pnp" else "gicp", True,
-                            prior.inliers, start, tracked)
+        self._make_keyframe(frame, gray, T_world_cam, features=features, depth=depth)
+        method = "gicp" if prior.method == "gicp" else ("klt" if prior is klt else "keyframe")
+        return self._result(frame, T_world_cam, prior.quality, method, True, prior.inliers, start, tracked)
+
+    def close(self) -> None:
+        """Finish a keyframe being built in the background and stop its worker."""
+        self._adopt_background_keyframe(wait=True)
+        self._executor.shutdown(wait=True)
 
     # -- steps --------------------------------------------------------------------------------
     def _timed(self, stage: str, fn, *args, **kwargs):
         t = time.perf_counter()
         out = fn(*args, **kwargs)
-        self.stats.add(stage, time.perf_counter() - t)
+        with self._stats_lock:
+            self.stats.add(stage, time.perf_counter() - t)
         return out
+
+    def _background_keyframe(self, frame: StereoFrame, gray: np.ndarray, kf: _Keyframe,
+                             T_world_klt: np.ndarray) -> _Keyframe:
+        """Worker thread: the keyframe of ``frame``, posed by LightGlue + PnP against ``kf`` when that is strong
+        and agrees with the KLT pose, else at the KLT pose."""
+        features = self._timed("aliked", self.extractor.extract, frame.left)
+        depth = self._depth(frame)
+        lg = self._lightglue_pnp(kf, features)
+        T = T_world_klt
+        if lg is not None and lg.inliers >= self.cfg.prior_pose.min_inliers and \
+                lg.quality >= self.cfg.odometry.min_quality:
+            T_lg = kf.T_world_cam @ lg.T_kf_cur
+            if np.linalg.norm(T_lg[:3, 3] - T_world_klt[:3, 3]) < self.cfg.odometry.max_step_m:
+                T = T_lg
+        return self._new_keyframe(gray, T, features, depth)
+
+    def _adopt_background_keyframe(self, wait: bool) -> bool:
+        """Make the keyframe built in the background the current one (once it is ready, or waiting for it)."""
+        job = self._background
+        if job is None or not (wait or job.done()):
+            return False
+        self._background = None
+        try:
+            keyframe = job.result()
+        except Exception as e:  # a failed background keyframe is dropped: tracking goes on with the old one
+            log.warning("odometry: building a keyframe failed: %s", e)
+            return False
+        self._keyframe = keyframe
+        self._track = _Track(keyframe.image, np.arange(len(keyframe.points)), keyframe.uv.astype(np.float32))
+        self.stats.keyframes += 1
+        return True
 
     def _depth(self, frame: StereoFrame) -> np.ndarray:
         return self._timed("depth", self.stereo.compute, frame.left, frame.right).depth
@@ -186,7 +248,6 @@ class StereoOdometry:
         constant-velocity guess) + PnP against the keyframe. Keeps the PnP inliers as the tracks."""
         kf, track = self._keyframe, self._track
         self._pending_depth = None
-        self._pending_features = None
         T_guess_kf = inverse(T_kf_guess)
         predicted = kf.points[track.ids] @ T_guess_kf[:3, :3].T + T_guess_kf[:3, 3]
         in_front = predicted[:, 2] > 0.1
@@ -221,14 +282,9 @@ class StereoOdometry:
     def _jumped(self, T_world_cam: np.ndarray) -> bool:
         return float(np.linalg.norm(T_world_cam[:3, 3] - self._last[:3, 3])) > self.cfg.odometry.max_step_m
 
-    def _keyframe_pose(self, frame: StereoFrame) -> Optional[PriorPose]:
-        """ALIKED on this frame, LightGlue against the keyframe, PnP (None when there is no model)."""
-        kf = self._keyframe
-        features = self._timed("aliked", self.extractor.extract, frame.left)
-        self._pending_features = features
-        self._frame_depth(frame)  # the keyframe-to-be needs it
+    def _lightglue_pnp(self, kf: _Keyframe, features: Features) -> Optional[PriorPose]:
+        """LightGlue of ``features`` against the keyframe's, PnP on the matches that have keyframe depth."""
         matches = self._timed("lightglue", self.matcher.match, kf.features, features)
-        # keyframe feature rows -> their 3D points
         row_to_point = np.full(len(kf.features), -1)
         row_to_point[kf.feature_index] = np.arange(len(kf.feature_index))
         point = row_to_point[matches.index0]
@@ -236,17 +292,20 @@ class StereoOdometry:
         return self._timed("pnp", solve_pnp, kf.points[point[has_3d]], features.keypoints[matches.index1[has_3d]],
                            self.intrinsics, self.cfg.prior_pose)
 
+    def _new_keyframe(self, gray: np.ndarray, T_world_cam: np.ndarray, features: Features,
+                      depth: np.ndarray) -> _Keyframe:
+        """A keyframe: its features with stereo depth lifted to 3D in its camera frame."""
+        d = _depth_at(depth, features.keypoints)
+        rows = np.nonzero((d > 0) & (d < self.cfg.odometry.max_point_depth_m))[0]
+        uv = features.keypoints[rows].astype(np.float64)
+        return _Keyframe(gray, T_world_cam, depth, features, self.intrinsics.unproject(uv, d[rows]), uv, rows)
+
     def _make_keyframe(self, frame: StereoFrame, gray: np.ndarray, T_world_cam: np.ndarray,
                        features: Optional[Features] = None, depth: Optional[np.ndarray] = None) -> None:
         features = features if features is not None else self._timed("aliked", self.extractor.extract, frame.left)
         depth = depth if depth is not None else self._depth(frame)
-        d = _depth_at(depth, features.keypoints)
-        rows = np.nonzero((d > 0) & (d < self.cfg.odometry.max_point_depth_m))[0]
-        uv = features.keypoints[rows].astype(np.float64)
-        points = self.intrinsics.unproject(uv, d[rows])
-        self._keyframe = _Keyframe(gray, T_world_cam, depth, features, points, uv, rows)
-        self._track = _Track(gray, np.arange(len(rows)), uv.astype(np.float32))
-        self._pending_features = None
+        self._keyframe = self._new_keyframe(gray, T_world_cam, features, depth)
+        self._track = _Track(gray, np.arange(len(self._keyframe.points)), self._keyframe.uv.astype(np.float32))
         self._pending_depth = None
         self.stats.keyframes += 1
 
