@@ -106,8 +106,14 @@ def main(argv: list[str] | None = None) -> None:
     cfg10 = load_config(REPO / "configs" / "sim_indoor.yaml", [*over, "rig.rate_hz=10", "sim.trajectory.num_frames=100"])
     flight10 = tmp / "flight10.mcap"
     record_simulation(cfg10, flight10, with_depth=False)
+    _, listener, published, _, _ = _run(cfg10, PassThrough(), tmp / "passthrough.mcap", flight10, 1.0, False)
+    sent = {s // 1000: w for s, w in published}
+    alone = [(m["received_ns"] - sent[m["time_usec"]]) / 1e6 for m in listener.of_type("ODOMETRY")
+             if m["time_usec"] in sent]
+    print(f"\ntransport alone (pass-through estimator, 10 Hz, publisher in this process): published -> ODOMETRY "
+          f"received p50 | p99 = {_percentiles(alone)} ms over {len(alone)} frames")
     final, listener, _, cpu, wall = _run(cfg10, PassThrough(), tmp / "transport.mcap", flight10, 1.0, True)
-    print(f"\ntransport alone: {final['frames']['processed']} frames of 640x480 gray stereo at 10 Hz from another "
+    print(f"transport alone: {final['frames']['processed']} frames of 640x480 gray stereo at 10 Hz from another "
           f"process, pass-through estimator, {len(listener.of_type('ODOMETRY'))} ODOMETRY received")
     print(f"CPU of the onboard side: {100 * cpu / wall:.1f} % of one core ({cpu:.2f} s over {wall:.1f} s)")
 
