@@ -23,6 +23,9 @@ import numpy as np
 
 from onboard.config import ZenohConfig, load_config
 from onboard.frontend.odometry import OdometryResult, StereoOdometry
+from onboard.io.mcap_log import McapLogReader
+from onboard.runtime.messages import FrameMessage, encode_frame
+from onboard.runtime.transport import keys, open_session
 from onboard.runtime.flight_log import read_flight_log
 from onboard.runtime.process import OnboardProcess
 from tools.mavlink_listener import MavlinkListener
@@ -45,16 +48,38 @@ def _percentiles(ms) -> str:
     return f"{np.percentile(ms, 50):.2f} | {np.percentile(ms, 99):.2f}"
 
 
-def _run(cfg, estimator, log: Path, flight: Path, rate: float, external_publisher: bool):
+def _publish_encoded(payloads: list[tuple[int, bytes]], rate_hz: float) -> list[tuple[int, int]]:
+    """Publish pre-encoded frames at ``rate_hz`` (no reading or encoding on the way): (stamp, wall ns) sent."""
+    session = open_session(ZenohConfig(connect=[ENDPOINT]))
+    pub = session.declare_publisher(keys("drone")["stereo"])
+    while not pub.matching_status.matching:
+        time.sleep(0.01)
+    sent, t0 = [], time.perf_counter()
+    for i, (stamp, payload) in enumerate(payloads):
+        time.sleep(max(0.0, t0 + i / rate_hz - time.perf_counter()))
+        sent.append((stamp, time.time_ns()))
+        pub.put(payload)
+    pub.undeclare()
+    session.close()
+    return sent
+
+
+def _run(cfg, estimator, log: Path, flight: Path, rate: float, publisher: str):
+    """publisher: 'replay' (lsg replay's code in this process), 'external' (lsg replay, another process) or
+    'encoded' (pre-encoded frames from this process, at the rig's rate)."""
     listener = MavlinkListener(f"udpin:127.0.0.1:{MAVLINK}").start()
     process = OnboardProcess(cfg, estimator, log_path=log).start()
     cpu0 = resource.getrusage(resource.RUSAGE_SELF)
     t0 = time.perf_counter()
     published = []
     try:
-        if external_publisher:
+        if publisher == "external":
             subprocess.run([sys.executable, "-m", "tools.cli", "replay", str(flight), "--rate", str(rate),
                             "--connect", ENDPOINT], check=True, capture_output=True)
+        elif publisher == "encoded":
+            payloads = [(f.stamp_ns, encode_frame(FrameMessage(f.stamp_ns, f.left, f.right)))
+                        for f in McapLogReader(flight)]
+            published = _publish_encoded(payloads, cfg.rig.rate_hz)
         else:
             published = replay(flight, ZenohConfig(connect=[ENDPOINT]), rate=rate, wait_for_subscriber_s=10)["published"]
         time.sleep(1.0)
@@ -78,7 +103,7 @@ def main(argv: list[str] | None = None) -> None:
     flight = tmp / "flight.mcap"
     record_simulation(cfg, flight)
 
-    final, listener, published, _, _ = _run(cfg, StereoOdometry(cfg), tmp / "e2e.mcap", flight, 1.0, False)
+    final, listener, published, _, _ = _run(cfg, StereoOdometry(cfg), tmp / "e2e.mcap", flight, 1.0, "replay")
     records = {r["stamp_ns"] // 1000: r for r in read_flight_log(tmp / "e2e.mcap")["/slam/odometry"]}
     sent = {s // 1000: w for s, w in published}
     rows = []
@@ -106,13 +131,13 @@ def main(argv: list[str] | None = None) -> None:
     cfg10 = load_config(REPO / "configs" / "sim_indoor.yaml", [*over, "rig.rate_hz=10", "sim.trajectory.num_frames=100"])
     flight10 = tmp / "flight10.mcap"
     record_simulation(cfg10, flight10, with_depth=False)
-    _, listener, published, _, _ = _run(cfg10, PassThrough(), tmp / "passthrough.mcap", flight10, 1.0, False)
+    _, listener, published, _, _ = _run(cfg10, PassThrough(), tmp / "passthrough.mcap", flight10, 1.0, "encoded")
     sent = {s // 1000: w for s, w in published}
     alone = [(m["received_ns"] - sent[m["time_usec"]]) / 1e6 for m in listener.of_type("ODOMETRY")
              if m["time_usec"] in sent]
-    print(f"\ntransport alone (pass-through estimator, 10 Hz, publisher in this process): published -> ODOMETRY "
+    print(f"\ntransport alone (pass-through estimator, 10 Hz, pre-encoded frames): published -> ODOMETRY "
           f"received p50 | p99 = {_percentiles(alone)} ms over {len(alone)} frames")
-    final, listener, _, cpu, wall = _run(cfg10, PassThrough(), tmp / "transport.mcap", flight10, 1.0, True)
+    final, listener, _, cpu, wall = _run(cfg10, PassThrough(), tmp / "transport.mcap", flight10, 1.0, "external")
     print(f"transport alone: {final['frames']['processed']} frames of 640x480 gray stereo at 10 Hz from another "
           f"process, pass-through estimator, {len(listener.of_type('ODOMETRY'))} ODOMETRY received")
     print(f"CPU of the onboard side: {100 * cpu / wall:.1f} % of one core ({cpu:.2f} s over {wall:.1f} s)")
