@@ -24,6 +24,7 @@ first frame's camera unless ``initial_pose`` says otherwise.
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -96,6 +97,15 @@ class OdometryStats:
         self.stage_s[stage] = self.stage_s.get(stage, 0.0) + seconds
 
 
+def _lower_thread_priority() -> None:
+    """Run the keyframe worker at nice +10 (Linux: per thread), so that the frame-rate path and the
+    transport get the cores first; where that is not allowed it simply keeps the normal priority."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 10)
+    except (AttributeError, OSError):
+        pass
+
+
 def _depth_at(depth: np.ndarray, uv: np.ndarray) -> np.ndarray:
     """Nearest-pixel depth at (N, 2) pixels, 0 outside the image."""
     h, w = depth.shape
@@ -131,7 +141,8 @@ class StereoOdometry:
         self._last: Optional[np.ndarray] = None  # T_world_cam of the previous frame
         self._velocity = np.eye(4)  # T_prev_cur of the last step (constant-velocity guess)
         self._pending_depth: Optional[np.ndarray] = None  # this frame's depth, once computed
-        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="odometry-keyframe")
+        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="odometry-keyframe",
+                                            initializer=_lower_thread_priority)
         self._background: Optional[Future] = None  # a keyframe being built (async_keyframes)
         self._stats_lock = threading.Lock()
 

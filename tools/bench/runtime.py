@@ -95,11 +95,12 @@ def _run(cfg, estimator, log: Path, flight: Path, rate: float, publisher: str):
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--frames", type=int, default=400)
+    p.add_argument("overrides", nargs="*", metavar="key.sub=value", help="config overrides of the end-to-end run")
     a = p.parse_args(argv)
     tmp = Path(tempfile.mkdtemp(prefix="lsg-bench-runtime-"))
     over = [f"sim.trajectory.num_frames={a.frames}", f"zenoh.listen=['{ENDPOINT}']",
             f"mavlink.connection=udpout:127.0.0.1:{MAVLINK}"]
-    cfg = load_config(REPO / "configs" / "sim_indoor.yaml", over)
+    cfg = load_config(REPO / "configs" / "sim_indoor.yaml", [*over, *a.overrides])
     flight = tmp / "flight.mcap"
     record_simulation(cfg, flight)
 
