@@ -53,44 +53,78 @@ def _tile_touches(u, v, a, b, c, opacity, x0, y0):
 
 
 @njit(cache=True)
+def _tile_range(u, v, r, tiles_x, tiles_y):
+    return (max(0, int((u - r) // TILE)), min(tiles_x, int((u + r) // TILE) + 1),
+            max(0, int((v - r) // TILE)), min(tiles_y, int((v + r) // TILE) + 1))
+
+
+@njit(parallel=True, cache=True)
 def bin_gaussians(means2d, conics, opacities, radii, order, width, height):
-    """Tile lists: (offsets (T + 1,) int64, gaussian index per pair (P,) int32), tiles row-major."""
+    """Tile lists: (offsets (T + 1,) int64, gaussian index per pair (P,) int32), tiles row-major, each list
+    in ``order`` (depth order). Parallel over Gaussians (count, then write at prefix-sum offsets), then a
+    stable counting sort of the pairs by tile."""
     tiles_x = (width + TILE - 1) // TILE
     tiles_y = (height + TILE - 1) // TILE
     n_tiles = tiles_x * tiles_y
-    counts = np.zeros(n_tiles + 1, np.int64)
-    for k in range(order.shape[0]):
+    n = order.shape[0]
+    counts = np.zeros(n + 1, np.int64)
+    for k in prange(n):
         g = order[k]
         r = radii[g]
         if r <= 0:
             continue
         u, v = means2d[g, 0], means2d[g, 1]
-        tx0, tx1 = max(0, int((u - r) // TILE)), min(tiles_x, int((u + r) // TILE) + 1)
-        ty0, ty1 = max(0, int((v - r) // TILE)), min(tiles_y, int((v + r) // TILE) + 1)
+        tx0, tx1, ty0, ty1 = _tile_range(u, v, r, tiles_x, tiles_y)
+        m = 0
+        for ty in range(ty0, ty1):
+            for tx in range(tx0, tx1):
+                m += _tile_touches(u, v, conics[g, 0], conics[g, 1], conics[g, 2], opacities[g], tx * TILE,
+                                   ty * TILE)
+        counts[k + 1] = m
+    starts = np.cumsum(counts)
+    pair_tile = np.empty(starts[-1], np.int32)
+    pair_gauss = np.empty(starts[-1], np.int32)
+    for k in prange(n):
+        g = order[k]
+        r = radii[g]
+        if r <= 0:
+            continue
+        u, v = means2d[g, 0], means2d[g, 1]
+        tx0, tx1, ty0, ty1 = _tile_range(u, v, r, tiles_x, tiles_y)
+        j = starts[k]
         for ty in range(ty0, ty1):
             for tx in range(tx0, tx1):
                 if _tile_touches(u, v, conics[g, 0], conics[g, 1], conics[g, 2], opacities[g], tx * TILE,
                                  ty * TILE):
-                    counts[ty * tiles_x + tx + 1] += 1
-    offsets = np.cumsum(counts)
+                    pair_tile[j] = ty * tiles_x + tx
+                    pair_gauss[j] = g
+                    j += 1
+    per_tile = np.zeros(n_tiles + 1, np.int64)
+    for i in range(pair_tile.shape[0]):
+        per_tile[pair_tile[i] + 1] += 1
+    offsets = np.cumsum(per_tile)
     fill = offsets[:-1].copy()
-    pairs = np.empty(offsets[-1], np.int32)
-    for k in range(order.shape[0]):
-        g = order[k]
-        r = radii[g]
-        if r <= 0:
-            continue
-        u, v = means2d[g, 0], means2d[g, 1]
-        tx0, tx1 = max(0, int((u - r) // TILE)), min(tiles_x, int((u + r) // TILE) + 1)
-        ty0, ty1 = max(0, int((v - r) // TILE)), min(tiles_y, int((v + r) // TILE) + 1)
-        for ty in range(ty0, ty1):
-            for tx in range(tx0, tx1):
-                if _tile_touches(u, v, conics[g, 0], conics[g, 1], conics[g, 2], opacities[g], tx * TILE,
-                                 ty * TILE):
-                    t = ty * tiles_x + tx
-                    pairs[fill[t]] = g
-                    fill[t] += 1
+    pairs = np.empty(pair_tile.shape[0], np.int32)
+    for i in range(pair_tile.shape[0]):  # stable: pairs stay in depth order within a tile
+        t = pair_tile[i]
+        pairs[fill[t]] = pair_gauss[i]
+        fill[t] += 1
     return offsets, pairs
+
+
+@njit(cache=True)
+def _constants(like):
+    """(0.5, ALPHA_MAX, ALPHA_MIN, T_MIN, 1) in the dtype of the array ``like``."""
+    c = np.array([0.5, ALPHA_MAX, ALPHA_MIN, T_MIN, 1.0]).astype(like.dtype)
+    return c[0], c[1], c[2], c[3], c[4]
+
+
+@njit(cache=True, inline="always")
+def _row_range(v, a, b, c, limit, y0, y_end):
+    """Rows [ya, yb) of the tile that the ellipse d^T conic d <= limit reaches: |dy| <= sqrt(limit a / det)."""
+    det = a * c - b * b
+    reach = np.sqrt(limit * a / det) + 1e-3 if det > 0 else 1e9
+    return max(y0, int(np.ceil(v - reach))), min(y_end, int(np.floor(v + reach)) + 1)
 
 
 @njit(cache=True, inline="always")
@@ -118,6 +152,9 @@ def rasterize_forward(means2d, conics, colors, opacities, depths, offsets, pairs
     out_depth = np.empty((height, width), dtype)
     out_t = np.empty((height, width), dtype)
     out_last = np.empty((height, width), np.int32)
+    # constants and pixel coordinates in the input's precision: float32 math stays float32 (expf)
+    half, alpha_max, alpha_min, t_min, one = _constants(means2d)
+    coords = np.arange(max(width, height)).astype(dtype)
     for tile in prange(n_tiles):
         x0 = (tile % tiles_x) * TILE
         y0 = (tile // tiles_x) * TILE
@@ -139,22 +176,23 @@ def rasterize_forward(means2d, conics, colors, opacities, depths, offsets, pairs
             o = opacities[g]
             limit = 2.0 * np.log(255.0 * o)
             cr, cg, cb, z = colors[g, 0], colors[g, 1], colors[g, 2], depths[g]
-            for y in range(y0, y_end):
+            ya, yb = _row_range(v, a, b, c, limit, y0, y_end)
+            for y in range(ya, yb):
                 lo, hi = _row_span(u, v, a, b, c, limit, y, x0)
-                dy = y - v
+                dy = coords[y] - v
                 for x in range(lo, min(hi + 1, x_end)):
                     p = (y - y0) * TILE + (x - x0)
                     if done[p]:
                         continue
-                    dx = x - u
-                    power = -0.5 * (a * dx * dx + c * dy * dy) - b * dx * dy
+                    dx = coords[x] - u
+                    power = -half * (a * dx * dx + c * dy * dy) - b * dx * dy
                     if power > 0:
                         continue
-                    alpha = min(ALPHA_MAX, o * np.exp(power))
-                    if alpha < ALPHA_MIN:
+                    alpha = min(alpha_max, o * np.exp(power))
+                    if alpha < alpha_min:
                         continue
-                    test_t = T[p] * (1 - alpha)
-                    if test_t < T_MIN:
+                    test_t = T[p] * (one - alpha)
+                    if test_t < t_min:
                         done[p] = True
                         remaining -= 1
                         continue
@@ -186,6 +224,9 @@ def rasterize_backward(means2d, conics, colors, opacities, depths, offsets, pair
     tiles_x = (width + TILE - 1) // TILE
     n_tiles = offsets.shape[0] - 1
     out = np.zeros((pairs.shape[0], PAIR_GRADS), dtype)
+    # constants and pixel coordinates in the input's precision: float32 math stays float32 (expf)
+    half, alpha_max, alpha_min, t_min, one = _constants(means2d)
+    coords = np.arange(max(width, height)).astype(dtype)
     for tile in prange(n_tiles):
         x0 = (tile % tiles_x) * TILE
         y0 = (tile // tiles_x) * TILE
@@ -221,48 +262,49 @@ def rasterize_backward(means2d, conics, colors, opacities, depths, offsets, pair
             o = opacities[g]
             limit = 2.0 * np.log(255.0 * o)
             cr, cg, cb, z = colors[g, 0], colors[g, 1], colors[g, 2], depths[g]
-            du = dv = da = db = dc = dr = dgg = dbb = do = dz = 0.0
-            for y in range(y0, y_end):
+            du = dv = da = db = dc = dr = dgg = dbb = do = dz = one - one  # in the input precision
+            ya, yb = _row_range(v, a, b, c, limit, y0, y_end)
+            for y in range(ya, yb):
                 lo, hi = _row_span(u, v, a, b, c, limit, y, x0)
-                dy = y - v
+                dy = coords[y] - v
                 for x in range(lo, min(hi + 1, x_end)):
                     p = (y - y0) * TILE + (x - x0)
                     if k > lastp[p]:
                         continue
-                    dx = x - u
-                    power = -0.5 * (a * dx * dx + c * dy * dy) - b * dx * dy
+                    dx = coords[x] - u
+                    power = -half * (a * dx * dx + c * dy * dy) - b * dx * dy
                     if power > 0:
                         continue
                     G = np.exp(power)
                     raw = o * G
-                    alpha = min(ALPHA_MAX, raw)
-                    if alpha < ALPHA_MIN:
+                    alpha = min(alpha_max, raw)
+                    if alpha < alpha_min:
                         continue
-                    one_minus = 1 - alpha
-                    T[p] = T[p] / one_minus  # transmittance before this Gaussian
-                    w = alpha * T[p]
-                    dr += gc[p, 0] * w
-                    dgg += gc[p, 1] * w
-                    dbb += gc[p, 2] * w
-                    dz += gd[p] * w
-                    dalpha = (gc[p, 0] * (T[p] * cr - Sc[p, 0] / one_minus)
-                              + gc[p, 1] * (T[p] * cg - Sc[p, 1] / one_minus)
-                              + gc[p, 2] * (T[p] * cb - Sc[p, 2] / one_minus)
-                              + gd[p] * (T[p] * z - Sd[p] / one_minus)
-                              + gs[p] * Tn[p] / one_minus)
+                    inv = one / (one - alpha)
+                    t_before = T[p] * inv  # transmittance before this Gaussian
+                    T[p] = t_before
+                    w = alpha * t_before
+                    g0, g1, g2, gz = gc[p, 0], gc[p, 1], gc[p, 2], gd[p]
+                    dr += g0 * w
+                    dgg += g1 * w
+                    dbb += g2 * w
+                    dz += gz * w
+                    # d(out)/d(alpha) = T c - (what is behind) / (1 - alpha); the silhouette: T_final / (1 - alpha)
+                    dalpha = (t_before * (g0 * cr + g1 * cg + g2 * cb + gz * z)
+                              - (g0 * Sc[p, 0] + g1 * Sc[p, 1] + g2 * Sc[p, 2] + gz * Sd[p] - gs[p] * Tn[p]) * inv)
                     Sc[p, 0] += w * cr
                     Sc[p, 1] += w * cg
                     Sc[p, 2] += w * cb
                     Sd[p] += w * z
-                    if raw < ALPHA_MAX:
+                    if raw < alpha_max:
                         do += dalpha * G
                         dpower = dalpha * raw
                         # power = -0.5 (a dx^2 + c dy^2) - b dx dy, with dx = px - u
                         du += dpower * (a * dx + b * dy)
                         dv += dpower * (b * dx + c * dy)
-                        da += dpower * (-0.5 * dx * dx)
+                        da += dpower * (-half * dx * dx)
                         db += dpower * (-dx * dy)
-                        dc += dpower * (-0.5 * dy * dy)
+                        dc += dpower * (-half * dy * dy)
             out[k, 0], out[k, 1], out[k, 2], out[k, 3], out[k, 4] = du, dv, da, db, dc
             out[k, 5], out[k, 6], out[k, 7], out[k, 8], out[k, 9] = dr, dgg, dbb, do, dz
     return out
