@@ -4,6 +4,7 @@ import time
 
 import numpy as np
 import pytest
+import zenoh
 
 from onboard.config import load_config
 from onboard.frontend.odometry import StereoOdometry
@@ -40,7 +41,8 @@ class Publisher:
 
     def __init__(self, port):
         self.session = open_session(ZenohConfig(connect=[f"tcp/127.0.0.1:{port}"]))
-        self.pub = self.session.declare_publisher(keys("drone")["stereo"])
+        # blocking: the burst test is about the onboard queue's drops, not Zenoh's own under congestion
+        self.pub = self.session.declare_publisher(keys("drone")["stereo"], congestion_control=zenoh.CongestionControl.BLOCK)
         deadline = time.time() + 5
         while not self.pub.matching_status.matching and time.time() < deadline:
             time.sleep(0.01)
