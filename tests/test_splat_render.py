@@ -6,9 +6,10 @@ import pytest
 import torch
 
 from onboard.geometry.se3 import make_pose, so3_exp
-from onboard.splat import Camera, GaussianMap, render
+from onboard.geometry.camera import PinholeIntrinsics
+from onboard.splat import GaussianMap, render
 
-CAM = Camera(60.0, 60.0, 23.5, 17.5, 48, 36)  # 3 x 3 tiles, the last ones partial
+CAM = PinholeIntrinsics(60.0, 60.0, 23.5, 17.5, 48, 36)  # 3 x 3 tiles, the last ones partial
 
 
 def _scene(n=6, seed=0, isotropic=False, dtype=torch.float64, opaque=False):
@@ -125,7 +126,7 @@ def test_fitting_gaussians_to_a_rendered_target_raises_psnr():
 
 def test_a_perturbed_pose_is_recovered_from_renders_of_a_fixed_map():
     gm = _scene(80, seed=4, dtype=torch.float64)
-    cam = Camera(120.0, 120.0, 47.5, 35.5, 96, 72)
+    cam = PinholeIntrinsics(120.0, 120.0, 47.5, 35.5, 96, 72)
     for p in gm.parameters().values():
         p.requires_grad_(False)
     with torch.no_grad():

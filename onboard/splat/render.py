@@ -1,6 +1,6 @@
 """The one public render entry: Gaussians + camera -> color, depth, silhouette, and what densification needs.
 
-``render(gaussians, camera, T_world_cam)`` projects in torch (``projection.py``) and rasterizes with
+``render(gaussians, camera, T_world_cam)`` (camera: ``onboard.geometry.camera.PinholeIntrinsics``) projects in torch (``projection.py``) and rasterizes with
 the backend: ``cpu`` (the numba tile kernel, ``cpu_kernel.py``, hand-written backward),
 ``reference`` (pure torch, the test oracle) or ``cuda`` (gsplat's ``rasterization``, imported only
 when torch sees a CUDA device, never on a CPU machine, where gsplat would try to JIT-build).
@@ -18,21 +18,10 @@ import numpy as np
 import torch
 
 from . import cpu_kernel
+from ..geometry.camera import PinholeIntrinsics
 from .gaussians import GaussianMap
 from .projection import Projected, project
 from .reference import rasterize_reference
-
-
-@dataclass(frozen=True)
-class Camera:
-    """Pinhole intrinsics (px) and image size."""
-
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    width: int
-    height: int
 
 
 @dataclass
@@ -75,7 +64,7 @@ class _RasterizeCPU(torch.autograd.Function):
         return per_g[:, 0:2], per_g[:, 2:5], per_g[:, 5:8], per_g[:, 8], per_g[:, 9], None, None, None, None
 
 
-def _rasterize_cuda(gaussians: GaussianMap, camera: Camera, T_world_cam, pose_delta, background):
+def _rasterize_cuda(gaussians: GaussianMap, camera: PinholeIntrinsics, T_world_cam, pose_delta, background):
     """gsplat on CUDA (unverified on this project's machines: none has a GPU)."""
     from gsplat import rasterization  # imported here only: a CPU machine never loads gsplat
 
@@ -95,7 +84,7 @@ def _rasterize_cuda(gaussians: GaussianMap, camera: Camera, T_world_cam, pose_de
                         meta["radii"][0], meta["radii"][0] > 0)
 
 
-def render(gaussians: GaussianMap, camera: Camera, T_world_cam, pose_delta: Optional[torch.Tensor] = None,
+def render(gaussians: GaussianMap, camera: PinholeIntrinsics, T_world_cam, pose_delta: Optional[torch.Tensor] = None,
            background=(0.0, 0.0, 0.0), backend: str = "auto", threads: int = 0) -> RenderOutput:
     """Render ``gaussians`` seen from ``T_world_cam @ exp(pose_delta)`` (T_world_cam (4, 4), OpenCV axes).
 
@@ -108,8 +97,6 @@ def render(gaussians: GaussianMap, camera: Camera, T_world_cam, pose_delta: Opti
     T = torch.as_tensor(T_world_cam, dtype=dtype)
     if T.shape != (4, 4) or not torch.isfinite(T).all():
         raise ValueError("T_world_cam must be a finite (4, 4) pose")
-    if camera.width <= 0 or camera.height <= 0:
-        raise ValueError(f"image size must be positive, got {camera.width}x{camera.height}")
     bg = torch.as_tensor(background, dtype=dtype).reshape(3)
     if backend == "auto":
         backend = "cuda" if gaussians.means.is_cuda else "cpu"

@@ -18,7 +18,8 @@ import time
 import numpy as np
 import torch
 
-from onboard.splat import Camera, GaussianMap, render
+from onboard.geometry.camera import PinholeIntrinsics
+from onboard.splat import GaussianMap, render
 from onboard.splat import cpu_kernel
 
 COLD_START = ("import time; t = time.perf_counter(); from tools.bench.splat import scene, step; "
@@ -27,9 +28,9 @@ CASES = [((320, 240), 20_000), ((320, 240), 100_000), ((640, 480), 200_000), ((6
 TARGET_MS = {0: 25, 1: 60, 2: 200, 3: 80}
 
 
-def scene(n: int, width: int, height: int, seed: int = 0) -> tuple[GaussianMap, Camera]:
+def scene(n: int, width: int, height: int, seed: int = 0) -> tuple[GaussianMap, PinholeIntrinsics]:
     f = 0.8 * width
-    cam = Camera(f, f, width / 2 - 0.5, height / 2 - 0.5, width, height)
+    cam = PinholeIntrinsics(f, f, width / 2 - 0.5, height / 2 - 0.5, width, height)
     g = torch.Generator().manual_seed(seed)
     z = 2 + 10 * torch.rand(n, generator=g)
     x = (torch.rand(n, generator=g) - 0.5) * width / f * z * 1.1
@@ -41,7 +42,7 @@ def scene(n: int, width: int, height: int, seed: int = 0) -> tuple[GaussianMap, 
     return gm, cam
 
 
-def step(gm: GaussianMap, cam: Camera, backend: str) -> None:
+def step(gm: GaussianMap, cam: PinholeIntrinsics, backend: str) -> None:
     out = render(gm, cam, torch.eye(4), background=(0.0, 0.0, 0.0), backend=backend)
     loss = out.color.sum() + out.depth.sum() + out.silhouette.sum()
     loss.backward()
