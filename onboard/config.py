@@ -197,6 +197,8 @@ class RuntimeConfig(_Section):
     queue_frames: int = Field(default=4, ge=1, description="input queue; when full the oldest frame is dropped")
     status_hz: float = Field(default=1.0, gt=0, description="status on Zenoh and in the flight log")
     stale_after_s: float = Field(default=2.0, gt=0, description="no frame for this long: status says so")
+    gil_switch_interval_ms: float = Field(default=0.5, gt=0, description="sys.setswitchinterval of the process "
+                                          "(Python's default 5 ms delays the receiving thread)")
 
 
 class TrajectorySourceConfig(_Section):

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import collections
 import queue
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -116,6 +117,9 @@ class OnboardProcess:
 
     # -- life cycle ---------------------------------------------------------------------------
     def start(self) -> "OnboardProcess":
+        # A thread that wants the GIL waits up to this long for it: Python's default (5 ms) shows up in the
+        # receive and publish latency whenever the estimator thread is busy in Python code.
+        sys.setswitchinterval(self.cfg.runtime.gil_switch_interval_ms / 1e3)
         self._subscriber = self.session.declare_subscriber(self.keys["stereo"], self._on_frame)
         for target, name in ((self._estimate_loop, "estimator"), (self._publish_loop, "publisher"),
                              (self._status_loop, "status")):
