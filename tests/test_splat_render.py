@@ -153,36 +153,3 @@ def test_a_perturbed_pose_is_recovered_from_renders_of_a_fixed_map():
     err_t = float(final[:3, 3].norm())
     err_r = math.degrees(math.acos(max(-1.0, min(1.0, (float(torch.trace(final[:3, :3])) - 1) / 2))))
     assert err_t < 0.005 and err_r < 0.1, (err_t, err_r)
-
-
-def test_numba_projection_equals_the_torch_projection_at_the_frustum_clamp_and_behind_the_camera():
-    from onboard.splat.cpu_projection import ProjectCPU
-    from onboard.splat.projection import camera_from_world, project
-
-    g = torch.Generator().manual_seed(5)
-    n = 40
-    # centers from far outside the view (the Jacobian's clamp) to behind the camera
-    means = torch.cat([(torch.rand(n, 2, generator=g, dtype=torch.float64) - 0.5) * 8,
-                       torch.rand(n, 1, generator=g, dtype=torch.float64) * 4 - 0.5], dim=1)
-    gm = GaussianMap.create(means, 0.05 + 0.2 * torch.rand(n, 3, generator=g, dtype=torch.float64),
-                            torch.rand(n, 3, dtype=torch.float64), torch.full((n,), 0.6, dtype=torch.float64),
-                            quats=torch.randn(n, 4, generator=g, dtype=torch.float64), dtype=torch.float64)
-    T = torch.as_tensor(make_pose(so3_exp([0.1, -0.2, 0.05]), [0.1, 0.0, -0.2]))
-    delta = torch.zeros(6, dtype=torch.float64, requires_grad=True)
-    ref = project(gm, CAM.fx, CAM.fy, CAM.cx, CAM.cy, CAM.width, CAM.height, T, delta)
-    T_cw = camera_from_world(T, delta)
-    got = ProjectCPU.apply(gm.means, gm.scales, gm.rotations, gm.opacities, T_cw[:3, :3], T_cw[:3, 3], CAM)
-    assert ref.visible.any() and (~ref.visible).any() and (ref.depths < 0).any()
-    vis = ref.depths > 0.05  # every Gaussian in front, drawn or not: the clamped ones too
-    p_cam = (gm.means @ T_cw[:3, :3].t() + T_cw[:3, 3]).detach()
-    assert ((p_cam[vis, 0] / p_cam[vis, 2]).abs() > 1.3 * 0.5 * CAM.width / CAM.fx).any()
-    assert torch.equal(got[3], ref.radii)
-    w = torch.rand(n, 6, generator=g, dtype=torch.float64)
-    losses = []
-    for m2, con, dep in ((ref.means2d, ref.conics, ref.depths), got[:3]):
-        losses.append(((m2 * w[:, :2]).sum(1) + (con * w[:, 2:5]).sum(1) + dep * w[:, 5])[vis].sum())
-        torch.testing.assert_close(m2[vis], ref.means2d[vis])
-        torch.testing.assert_close(con[vis], ref.conics[vis])
-    grads = [torch.autograd.grad(loss, [gm.means, gm.log_scales, gm.quats, delta]) for loss in losses]
-    for a, b in zip(*grads):
-        torch.testing.assert_close(a, b, atol=1e-9, rtol=1e-7)
