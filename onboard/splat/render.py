@@ -1,8 +1,7 @@
 """The one public render entry: Gaussians + camera -> color, depth, silhouette, and what densification needs.
 
-``render(gaussians, camera, T_world_cam)`` (camera: ``onboard.geometry.camera.PinholeIntrinsics``)
-projects (numba, ``cpu_projection.py``, for ``cpu``; torch, ``projection.py``, for ``reference``)
-and rasterizes with the backend: ``cpu`` (the numba tile kernel, ``cpu_kernel.py``, hand-written backward),
+``render(gaussians, camera, T_world_cam)`` (camera: ``onboard.geometry.camera.PinholeIntrinsics``) projects in torch (``projection.py``) and rasterizes with
+the backend: ``cpu`` (the numba tile kernel, ``cpu_kernel.py``, hand-written backward),
 ``reference`` (pure torch, the test oracle) or ``cuda`` (gsplat's ``rasterization``, imported only
 when torch sees a CUDA device, never on a CPU machine, where gsplat would try to JIT-build).
 Gradients flow to every Gaussian attribute and to ``pose_delta``, a (6,) = (rho, phi) tangent
@@ -21,8 +20,7 @@ import torch
 from . import cpu_kernel
 from ..geometry.camera import PinholeIntrinsics
 from .gaussians import GaussianMap
-from .cpu_projection import ProjectCPU
-from .projection import Projected, camera_from_world, project
+from .projection import Projected, project
 from .reference import rasterize_reference
 
 
@@ -108,14 +106,8 @@ def render(gaussians: GaussianMap, camera: PinholeIntrinsics, T_world_cam, pose_
         return _rasterize_cuda(gaussians, camera, T, pose_delta, bg.to(gaussians.means.device))
     if backend not in ("cpu", "reference"):
         raise ValueError(f"unknown backend {backend!r}; expected auto, cpu, reference or cuda")
-    if backend == "reference":
-        proj = project(gaussians, camera.fx, camera.fy, camera.cx, camera.cy, camera.width, camera.height, T,
-                       pose_delta)
-    else:
-        T_cw = camera_from_world(T, pose_delta)
-        means2d, conics, depths, radii = ProjectCPU.apply(gaussians.means, gaussians.scales, gaussians.rotations,
-                                                          gaussians.opacities, T_cw[:3, :3], T_cw[:3, 3], camera)
-        proj = Projected(means2d, conics, depths, radii, radii > 0)
+    proj: Projected = project(gaussians, camera.fx, camera.fy, camera.cx, camera.cy, camera.width, camera.height,
+                              T, pose_delta)
     means2d = proj.means2d
     if means2d.requires_grad:
         means2d.retain_grad()
