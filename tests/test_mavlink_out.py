@@ -111,5 +111,31 @@ def test_an_absent_peer_is_counted_not_raised():
 
 
 def test_a_missing_serial_port_is_a_clear_error():
-    with pytest.raises(ValueError, match="cannot open MAVLink connection '/dev/ttyDOESNOTEXIST"):
+    with pytest.raises(ValueError, match="cannot open MAVLink connection '/dev/ttyDOESNOTEXIST.*could not open port"):
         MavlinkSender(MavlinkConfig(connection="/dev/ttyDOESNOTEXIST,57600"), T_BODY_CAM)
+
+
+def test_odometry_goes_out_on_a_serial_line():
+    """A pseudo-terminal stands for the autopilot's serial port (pyserial opens it like a UART)."""
+    import os
+    import select
+
+    from pymavlink.dialects.v20 import common as mavlink2
+
+    master, slave = os.openpty()
+    sender = MavlinkSender(MavlinkConfig(connection=f"{os.ttyname(slave)},921600"), T_BODY_CAM)
+    try:
+        sender.send_pose(0, np.eye(4), 1.0, 0)
+        sender.send_pose(100_000_000, make_pose(np.eye(3), [0, 0, 0.2]), 0.9, 1)
+        data, deadline = b"", time.time() + 3
+        parser = mavlink2.MAVLink(None)
+        got = []
+        while len(got) < 2 and time.time() < deadline:
+            if select.select([master], [], [], 0.1)[0]:
+                got += [m for m in parser.parse_buffer(os.read(master, 4096)) or [] if m.get_type() == "ODOMETRY"]
+    finally:
+        sender.close()
+        os.close(master)
+        os.close(slave)
+    assert len(got) == 2
+    assert got[1].x == pytest.approx(0.2) and got[1].quality == 90 and got[1].reset_counter == 1
