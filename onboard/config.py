@@ -104,6 +104,8 @@ class FeatureConfig(_Section):
                                   description="LightGlue layers run (of 9); names the model lightglue-aliked-L<N>.onnx")
     match_threshold: float = Field(default=0.1, gt=0, lt=1, description="LightGlue's filter_threshold")
     threads: int = Field(default=0, ge=0, description="onnxruntime threads; 0 = min(2, cores)")
+    models_dir: Optional[str] = Field(default=None, description="folder of the exported .onnx models (relative to "
+                                      "the config file); default: the repository's models/")
 
 
 class PriorPoseConfig(_Section):

@@ -95,3 +95,14 @@ def test_normalized_keypoints_span_the_longer_side():
 def test_missing_model_names_the_file_and_the_fix(tmp_path):
     with pytest.raises(ModelMissingError, match="setup.sh"):
         AlikedExtractor(FeatureConfig(), models_dir=tmp_path)
+
+
+def test_the_odometry_loads_models_from_the_configured_folder(tmp_path):
+    from onboard.config import load_config
+    from onboard.frontend.odometry import StereoOdometry
+
+    from .conftest import REPO
+
+    cfg = load_config(REPO / "configs" / "sim_indoor.yaml", [f"features.models_dir={tmp_path}"])
+    with pytest.raises(ModelMissingError, match=str(tmp_path)):
+        StereoOdometry(cfg)

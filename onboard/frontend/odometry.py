@@ -39,7 +39,7 @@ from ..geometry.camera import StereoCalibration
 from ..geometry.se3 import inverse, rotation_angle_deg
 from ..io.errors import log
 from ..io.frames import StereoFrame
-from .features import AlikedExtractor, Features, LightGlueMatcher
+from .features import REPO_MODELS, AlikedExtractor, Features, LightGlueMatcher
 from .klt import KltTracker
 from .prior_pose import PriorPose, register_depth, solve_pnp
 
@@ -130,8 +130,9 @@ class StereoOdometry:
         self.intrinsics = calibration.intrinsics
         self.stereo = stereo or make_stereo_depth(cfg.stereo, calibration,
                                                   config_dir=None if cfg.source is None else cfg.resolve_path("."))
-        self.extractor = extractor or AlikedExtractor(cfg.features)
-        self.matcher = matcher or LightGlueMatcher(cfg.features)
+        models = REPO_MODELS if cfg.features.models_dir is None else cfg.resolve_path(cfg.features.models_dir)
+        self.extractor = extractor or AlikedExtractor(cfg.features, models)
+        self.matcher = matcher or LightGlueMatcher(cfg.features, models)
         self.klt = KltTracker()
         self.initial_pose = np.asarray(initial_pose, dtype=np.float64)
         self.reset_counter = 0
