@@ -183,7 +183,8 @@ class MavlinkConfig(_Section):
     """Poses to the autopilot (onboard/runtime/mavlink_out.py), MAVLink 2 through pymavlink."""
 
     connection: str = Field(default="udpout:127.0.0.1:14540",
-                            description="pymavlink connection: udpout:HOST:PORT, udpin:HOST:PORT or /dev/ttyXXX,BAUD")
+                            description="pymavlink connection, e.g. udpout:127.0.0.1:14540, udpin:0.0.0.0:14550 "
+                                        "or a serial device with its baud rate, /dev/ttyTHS1,921600")
     system_id: int = Field(default=1, ge=1, le=255, description="the vehicle's system id")
     component_id: int = Field(default=197, ge=1, le=255, description="197 = MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY")
     vision_position_estimate: bool = Field(default=False, description="also send VISION_POSITION_ESTIMATE (older "

@@ -59,6 +59,8 @@ def run_odometry(frames: Iterable[StereoFrame], cfg: Config, out_dir: str | Path
                                   "reset_counter": r.reset_counter, "latency_ms": r.latency_s * 1e3}) + "\n")
             if progress:
                 progress(len(results), total or len(results))
+    if odometry is not None:
+        odometry.close()
     if not results:
         raise ValueError("the sequence yielded no frame")
     stamps = np.array([r.stamp_ns for r in results], dtype=np.int64)

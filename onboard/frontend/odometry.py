@@ -90,7 +90,6 @@ class OdometryStats:
     frames: int = 0
     keyframes: int = 0
     gicp: int = 0
-    lost: int = 0
     stage_s: dict[str, float] = field(default_factory=dict)
 
     def add(self, stage: str, seconds: float) -> None:
@@ -141,7 +140,6 @@ class StereoOdometry:
         self._track: Optional[_Track] = None
         self._last: Optional[np.ndarray] = None  # T_world_cam of the previous frame
         self._velocity = np.eye(4)  # T_prev_cur of the last step (constant-velocity guess)
-        self._pending_depth: Optional[np.ndarray] = None  # this frame's depth, once computed
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="odometry-keyframe",
                                             initializer=_lower_thread_priority)
         self._background: Optional[Future] = None  # a keyframe being built (async_keyframes)
@@ -177,7 +175,7 @@ class StereoOdometry:
         if self._adopt_background_keyframe(wait=True):
             kf = self._keyframe
         features = self._timed("aliked", self.extractor.extract, frame.left)
-        depth = self._frame_depth(frame)
+        depth = self._depth(frame)
         candidates = []  # (T_world_cam, PriorPose) in order of preference
         lg = self._lightglue_pnp(kf, features)
         if lg is not None and lg.inliers >= self.cfg.prior_pose.min_inliers:
@@ -195,7 +193,7 @@ class StereoOdometry:
         chosen = next(((T, p) for T, p in candidates if p.quality >= self.cfg.odometry.min_quality
                        and not self._jumped(T)), None)
         if chosen is None:
-            return self._reinitialise(frame, gray, guess, start)
+            return self._reinitialise(frame, gray, guess, start, features, depth)
         T_world_cam, prior = chosen
         self.stats.gicp += prior.method == "gicp"
         self._make_keyframe(frame, gray, T_world_cam, features=features, depth=depth)
@@ -249,17 +247,10 @@ class StereoOdometry:
     def _depth(self, frame: StereoFrame) -> np.ndarray:
         return self._timed("depth", self.stereo.compute, frame.left, frame.right).depth
 
-    def _frame_depth(self, frame: StereoFrame) -> np.ndarray:
-        """This frame's depth, computed once (GICP and the keyframe that may follow share it)."""
-        if self._pending_depth is None:
-            self._pending_depth = self._depth(frame)
-        return self._pending_depth
-
     def _track_frame(self, gray: np.ndarray, T_kf_guess: np.ndarray) -> tuple[Optional[PriorPose], int]:
         """KLT of the keyframe points from the previous frame (search started at their projection under the
         constant-velocity guess) + PnP against the keyframe. Keeps the PnP inliers as the tracks."""
         kf, track = self._keyframe, self._track
-        self._pending_depth = None
         T_guess_kf = inverse(T_kf_guess)
         predicted = kf.points[track.ids] @ T_guess_kf[:3, :3].T + T_guess_kf[:3, 3]
         in_front = predicted[:, 2] > 0.1
@@ -318,14 +309,13 @@ class StereoOdometry:
         depth = depth if depth is not None else self._depth(frame)
         self._keyframe = self._new_keyframe(gray, T_world_cam, features, depth)
         self._track = _Track(gray, np.arange(len(self._keyframe.points)), self._keyframe.uv.astype(np.float32))
-        self._pending_depth = None
         self.stats.keyframes += 1
 
-    def _reinitialise(self, frame: StereoFrame, gray: np.ndarray, guess: np.ndarray, start: float) -> OdometryResult:
+    def _reinitialise(self, frame: StereoFrame, gray: np.ndarray, guess: np.ndarray, start: float,
+                      features: Features, depth: np.ndarray) -> OdometryResult:
         """Tracking lost: a new keyframe at the constant-velocity guess, counted in ``reset_counter``."""
         self.reset_counter += 1
-        self.stats.lost += 1
-        self._make_keyframe(frame, gray, guess, depth=self._pending_depth)
+        self._make_keyframe(frame, gray, guess, features=features, depth=depth)
         return self._result(frame, guess, -1.0, "lost", True, 0, start)
 
     def _result(self, frame: StereoFrame, T_world_cam: np.ndarray, quality: float, method: str,

@@ -10,7 +10,7 @@ the current camera in the keyframe camera frame (OpenCV axes).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable, Optional
+from typing import Optional
 
 import cv2
 import numpy as np
@@ -95,17 +95,11 @@ def register_depth(depth_kf: np.ndarray, depth_cur: np.ndarray, intr: PinholeInt
 
 
 def estimate_prior_pose(points_kf: np.ndarray, uv_cur: np.ndarray, intr: PinholeIntrinsics,
-                        depth_kf: np.ndarray, depth_cur: np.ndarray | Callable[[], np.ndarray],
-                        cfg: PriorPoseConfig = PriorPoseConfig(),
+                        depth_kf: np.ndarray, depth_cur: np.ndarray, cfg: PriorPoseConfig = PriorPoseConfig(),
                         T_kf_cur_guess: np.ndarray = np.eye(4)) -> Optional[PriorPose]:
-    """PnP first; GICP (started from the PnP pose if any, else the guess) when inliers are few.
-
-    depth_cur may be a function returning the current depth: it is then called only for GICP.
-    """
+    """PnP first; GICP (started from the PnP pose if any, else the guess) when inliers are few."""
     pnp = solve_pnp(points_kf, uv_cur, intr, cfg)
     if pnp is not None and pnp.inliers >= cfg.min_inliers:
         return pnp
-    if callable(depth_cur):
-        depth_cur = depth_cur()
     gicp = register_depth(depth_kf, depth_cur, intr, pnp.T_kf_cur if pnp is not None else T_kf_cur_guess, cfg)
     return gicp if gicp is not None else pnp

@@ -40,6 +40,8 @@ from .transport import keys, open_session
 class Estimator(Protocol):
     def process(self, frame: StereoFrame) -> OdometryResult: ...
 
+    def close(self) -> None: ...
+
 
 @dataclass
 class Received:
@@ -135,6 +137,7 @@ class OnboardProcess:
         self._stop.set()
         for name in ("estimator", "status"):
             self._threads[name].join(timeout)
+        self.estimator.close()
         self._drain.set()
         self._threads["publisher"].join(timeout)
         final = self.status()

@@ -112,6 +112,14 @@ def bin_gaussians(means2d, conics, opacities, radii, order, width, height):
     return offsets, pairs
 
 
+@njit(cache=True, inline="always")
+def _tile_bounds(tile, tiles_x, width, height):
+    """Pixel bounds of a tile: (x0, y0, x_end, y_end), the ends clipped to the image."""
+    x0 = (tile % tiles_x) * TILE
+    y0 = (tile // tiles_x) * TILE
+    return x0, y0, min(x0 + TILE, width), min(y0 + TILE, height)
+
+
 @njit(cache=True)
 def _constants(like):
     """(0.5, ALPHA_MAX, ALPHA_MIN, T_MIN, 1) in the dtype of the array ``like``."""
@@ -156,10 +164,7 @@ def rasterize_forward(means2d, conics, colors, opacities, depths, offsets, pairs
     half, alpha_max, alpha_min, t_min, one = _constants(means2d)
     coords = np.arange(max(width, height)).astype(dtype)
     for tile in prange(n_tiles):
-        x0 = (tile % tiles_x) * TILE
-        y0 = (tile // tiles_x) * TILE
-        x_end = min(x0 + TILE, width)
-        y_end = min(y0 + TILE, height)
+        x0, y0, x_end, y_end = _tile_bounds(tile, tiles_x, width, height)
         n = TILE * TILE
         T = np.ones(n, dtype)
         C = np.zeros((n, 3), dtype)
@@ -228,10 +233,7 @@ def rasterize_backward(means2d, conics, colors, opacities, depths, offsets, pair
     half, alpha_max, alpha_min, t_min, one = _constants(means2d)
     coords = np.arange(max(width, height)).astype(dtype)
     for tile in prange(n_tiles):
-        x0 = (tile % tiles_x) * TILE
-        y0 = (tile // tiles_x) * TILE
-        x_end = min(x0 + TILE, width)
-        y_end = min(y0 + TILE, height)
+        x0, y0, x_end, y_end = _tile_bounds(tile, tiles_x, width, height)
         n = TILE * TILE
         T = np.zeros(n, dtype)
         Tn = np.zeros(n, dtype)

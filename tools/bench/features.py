@@ -13,7 +13,7 @@ import torch
 
 from onboard.config import FeatureConfig, load_config
 from onboard.frontend.features import AlikedExtractor, LightGlueMatcher
-from tools.bench.timing import median_p90_ms
+from tools.bench.timing import median_p90_ms, print_stage_table
 from tools.sim.simulator import StereoSimulator
 
 REPO = Path(__file__).resolve().parents[2]
@@ -55,10 +55,7 @@ def main() -> None:
             ("kornia ALIKED-n16 (torch, reference)", median_p90_ms(lambda: reference(image), 5)),
             ("kornia LightGlue 9 layers (torch, reference)", median_p90_ms(lambda: lightglue(*inputs), 5)),
         ]
-    print("| stage (640x480, 2 threads) | median ms | p90 ms |")
-    print("|---|---|---|")
-    for name, (med, p90) in rows:
-        print(f"| {name} | {med:.0f} | {p90:.0f} |")
+    print_stage_table(rows, "stage (640x480, 2 threads)", digits=0)
 
 
 if __name__ == "__main__":

@@ -14,7 +14,7 @@ from onboard.config import load_config
 from onboard.depth import SgbmStereo
 from onboard.frontend.klt import KltTracker
 from onboard.frontend.prior_pose import register_depth, solve_pnp
-from tools.bench.timing import median_p90_ms
+from tools.bench.timing import median_p90_ms, print_stage_table
 from tools.sim.simulator import StereoSimulator
 
 REPO = Path(__file__).resolve().parents[2]
@@ -41,10 +41,7 @@ def main() -> None:
         (f"PnP RANSAC + refine, {use.sum()} points", median_p90_ms(lambda: solve_pnp(pts, uv, intr, cfg.prior_pose))),
         ("GICP of the two depth clouds", median_p90_ms(lambda: register_depth(d0, d1, intr, np.eye(4), cfg.prior_pose))),
     ]
-    print("| stage (640x480, 2 threads) | median ms | p90 ms |")
-    print("|---|---|---|")
-    for name, (med, p90) in rows:
-        print(f"| {name} | {med:.1f} | {p90:.1f} |")
+    print_stage_table(rows, "stage (640x480, 2 threads)", digits=1)
 
 
 if __name__ == "__main__":

@@ -42,6 +42,9 @@ class PassThrough:
     def process(self, frame) -> OdometryResult:
         return OdometryResult(frame.index, frame.stamp_ns, np.eye(4), 1.0, "klt", False, 0, 0, 0, 0.0)
 
+    def close(self) -> None:
+        pass
+
 
 def _percentiles(ms) -> str:
     ms = np.asarray(ms)

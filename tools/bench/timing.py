@@ -16,3 +16,11 @@ def median_p90_ms(fn: Callable[[], object], repeats: int = 30) -> tuple[float, f
         fn()
         ts.append(1e3 * (time.perf_counter() - t0))
     return float(np.median(ts)), float(np.percentile(ts, 90))
+
+
+def print_stage_table(rows: list[tuple[str, tuple[float, float]]], title: str, digits: int = 1) -> None:
+    """rows of (stage, (median ms, p90 ms)) as a Markdown table."""
+    print(f"| {title} | median ms | p90 ms |")
+    print("|---|---|---|")
+    for name, (med, p90) in rows:
+        print(f"| {name} | {med:.{digits}f} | {p90:.{digits}f} |")
