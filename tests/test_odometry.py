@@ -89,6 +89,15 @@ def test_lsg_odometry_runs_on_a_real_euroc_folder(tmp_path, capsys):
     assert len(np.loadtxt(tmp_path / "trajectory.tum")) == 3
 
 
+def test_lsg_odometry_takes_overrides_after_its_options(tmp_path, capsys):
+    from tools.cli import main
+
+    assert main(["odometry", "sim", "--config", str(REPO / "configs" / "sim_indoor.yaml"), "--out", str(tmp_path),
+                 "rig.width=320", "rig.height=240", "rig.cx=159.5", "rig.cy=119.5", "rig.fx=190.0", "rig.fy=190.0",
+                 "stereo.num_disparities=64", "sim.trajectory.num_frames=4"]) == 0
+    assert len(np.loadtxt(tmp_path / "trajectory.tum")) == 4
+
+
 def test_lsg_odometry_on_a_config_without_simulator_is_a_clear_error(tmp_path, capsys):
     from tools.cli import main
 

@@ -234,7 +234,13 @@ def main(argv: list[str] | None = None) -> int:
     from onboard.config import ConfigError
     from onboard.io.errors import DatasetError
 
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    # key.sub=value overrides may follow the options even after a positional (argparse leaves them over then)
+    args, extra = parser.parse_known_args(argv)
+    if extra:
+        if not hasattr(args, "overrides") or any(e.startswith("-") or "=" not in e for e in extra):
+            parser.error(f"unrecognized arguments: {' '.join(extra)}")
+        args.overrides = [*args.overrides, *extra]
     try:
         return args.func(args)
     except (ConfigError, DatasetError, ValueError) as e:
