@@ -56,8 +56,14 @@ def _cmd_replay(a) -> int:
     from tools.replay import replay
 
     zcfg = ZenohConfig(prefix=a.prefix, mode=a.mode, connect=a.connect, listen=a.listen)
-    r = replay(a.src, zcfg, rate=a.rate, encoding=a.encoding, progress=_Progress("replay"))
+    r = replay(a.src, zcfg, rate=a.rate, encoding=a.encoding, progress=_Progress("replay"),
+               wait_for_subscriber_s=a.wait_for_subscriber)
     print(f"published {r['sent']} frames on {a.prefix}/camera/stereo in {r['seconds']:.1f} s; skipped {r['skipped']}")
+    if a.published:
+        with open(a.published, "w") as f:
+            for stamp_ns, wall_ns in r["published"]:
+                f.write(json.dumps({"stamp_ns": stamp_ns, "published_ns": wall_ns}) + "\n")
+        print(f"publish times: {a.published}")
     return 0
 
 
@@ -187,6 +193,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--connect", action="append", default=[], help="Zenoh endpoint, e.g. tcp/127.0.0.1:7447")
     r.add_argument("--listen", action="append", default=[])
     r.add_argument("--encoding", default="raw", choices=("raw", "png"))
+    r.add_argument("--wait-for-subscriber", type=float, default=0.0, metavar="S",
+                   help="wait up to S seconds for a subscriber before the first frame (0: publish at once)")
+    r.add_argument("--published", metavar="FILE.jsonl",
+                   help="write each frame's stamp and the wall-clock time it was published (latency measurements)")
     r.set_defaults(func=_cmd_replay)
 
     e = sub.add_parser("evaluate", help="ATE / RPE / KITTI metric of a trajectory, report with plot")

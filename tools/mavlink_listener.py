@@ -55,3 +55,28 @@ class MavlinkListener:
         with open(path, "w") as f:
             for m in self.messages:
                 f.write(json.dumps(m, default=float) + "\n")
+
+
+def main(argv: list[str] | None = None) -> None:
+    """``python -m tools.mavlink_listener udpin:127.0.0.1:14540 --out received.jsonl``: receive until SIGINT or
+    SIGTERM, then write every recorded message as a JSON line (prints ``listening`` once the port is bound)."""
+    import argparse
+    import signal
+
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("connection", help="pymavlink connection string, e.g. udpin:127.0.0.1:14540")
+    p.add_argument("--out", required=True, help="JSON-lines file of the received messages")
+    a = p.parse_args(argv)
+    listener = MavlinkListener(a.connection).start()
+    done = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: done.set())
+    print("listening", flush=True)
+    done.wait()
+    listener.stop()
+    listener.save(a.out)
+    print(f"{len(listener.messages)} messages ({listener.bad} bad) -> {a.out}", flush=True)
+
+
+if __name__ == "__main__":
+    main()

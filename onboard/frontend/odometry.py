@@ -129,9 +129,14 @@ class StereoOdometry:
         self.intrinsics = calibration.intrinsics
         self.stereo = stereo or make_stereo_depth(cfg.stereo, calibration,
                                                   config_dir=None if cfg.source is None else cfg.resolve_path("."))
+        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="odometry-keyframe",
+                                            initializer=_lower_thread_priority)
         models = REPO_MODELS if cfg.features.models_dir is None else cfg.resolve_path(cfg.features.models_dir)
-        self.extractor = extractor or AlikedExtractor(cfg.features, models)
-        self.matcher = matcher or LightGlueMatcher(cfg.features, models)
+        # The models are loaded in the keyframe worker: onnxruntime's own threads, created with a session,
+        # inherit the creating thread's (lowered) priority, so that the networks yield to the frame-rate path.
+        self.extractor, self.matcher = self._executor.submit(
+            lambda: (extractor or AlikedExtractor(cfg.features, models),
+                     matcher or LightGlueMatcher(cfg.features, models))).result()
         self.klt = KltTracker()
         self.initial_pose = np.asarray(initial_pose, dtype=np.float64)
         self.reset_counter = 0
@@ -140,8 +145,6 @@ class StereoOdometry:
         self._track: Optional[_Track] = None
         self._last: Optional[np.ndarray] = None  # T_world_cam of the previous frame
         self._velocity = np.eye(4)  # T_prev_cur of the last step (constant-velocity guess)
-        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="odometry-keyframe",
-                                            initializer=_lower_thread_priority)
         self._background: Optional[Future] = None  # a keyframe being built (async_keyframes)
         self._stats_lock = threading.Lock()
 

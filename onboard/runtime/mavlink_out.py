@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 import os
+import threading
 import time
 from dataclasses import dataclass
 from typing import Optional
@@ -110,10 +111,12 @@ class MavlinkSender:
         self.errors = 0
         self.last_error = ""
         self._last_heartbeat = 0.0
+        self._lock = threading.Lock()
 
     def _send(self, fn, *args, **kwargs) -> bool:
         try:
-            fn(*args, **kwargs)
+            with self._lock:  # poses (estimator thread) and heartbeats (recorder thread) share the sequence number
+                fn(*args, **kwargs)
             return True
         except OSError as e:
             self.errors += 1

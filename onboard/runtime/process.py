@@ -6,9 +6,11 @@ Threads, so that receiving never waits for compute:
   keep the newest; when the queue is full the oldest waiting frame is dropped and counted
   (``dropped_queue``): the autopilot wants the latest pose, not a backlog.
 - The estimator thread decodes (a corrupt message, a frame of the wrong size or a stamp not after
-  the previous one is skipped and counted, with the reason in the status) and runs the estimator.
-- The publisher thread sends ODOMETRY (+ HEARTBEAT), publishes the pose on Zenoh and writes the
-  flight log; the status (counters, tracking state, latency) goes out at ``runtime.status_hz``.
+  the previous one is skipped and counted, with the reason in the status), runs the estimator and
+  sends the pose at once: ODOMETRY over MAVLink (a datagram or a serial write; no thread hand-off
+  between the estimate and the autopilot) and the pose on Zenoh.
+- The recorder thread writes the flight log and sends HEARTBEAT; the status (counters, tracking
+  state, latency) goes out at ``runtime.status_hz``.
 
 ``stop()`` (SIGINT / SIGTERM in ``lsg onboard``) finishes the frame in work, closes the log and
 the connections. Nothing a peer sends or fails to send stops the process.
@@ -32,7 +34,7 @@ from ..frontend.odometry import OdometryResult
 from ..io.errors import log
 from ..io.frames import StereoFrame
 from .flight_log import FlightLog
-from .mavlink_out import MavlinkSender, mavlink_quality
+from .mavlink_out import BodyOdometry, MavlinkSender, mavlink_quality
 from .messages import MessageError, PoseMessage, decode_frame, encode_pose, encode_status
 from .transport import keys, open_session
 
@@ -111,7 +113,7 @@ class OnboardProcess:
         self._index = 0
         self._outbox: queue.Queue = queue.Queue()
         self._stop = threading.Event()  # estimator and status threads
-        self._drain = threading.Event()  # publisher: set once the estimator has stopped
+        self._drain = threading.Event()  # recorder: set once the estimator has stopped
         self._threads: dict[str, threading.Thread] = {}
         self._subscriber = None
         self._pose_pub = self.session.declare_publisher(self.keys["pose"])
@@ -123,7 +125,7 @@ class OnboardProcess:
         # receive and publish latency whenever the estimator thread is busy in Python code.
         sys.setswitchinterval(self.cfg.runtime.gil_switch_interval_ms / 1e3)
         self._subscriber = self.session.declare_subscriber(self.keys["stereo"], self._on_frame)
-        for target, name in ((self._estimate_loop, "estimator"), (self._publish_loop, "publisher"),
+        for target, name in ((self._estimate_loop, "estimator"), (self._record_loop, "recorder"),
                              (self._status_loop, "status")):
             self._threads[name] = threading.Thread(target=target, name=f"onboard-{name}", daemon=True)
             self._threads[name].start()
@@ -139,7 +141,7 @@ class OnboardProcess:
             self._threads[name].join(timeout)
         self.estimator.close()
         self._drain.set()
-        self._threads["publisher"].join(timeout)
+        self._threads["recorder"].join(timeout)
         final = self.status()
         self._write_status(final)
         if self.flight_log is not None:
@@ -199,23 +201,12 @@ class OnboardProcess:
                 continue
             compute_s = time.perf_counter() - t0
             self.counts["processed"] += 1
-            self._outbox.put(("pose", item, dequeued_ns, compute_s, result))
+            body, sent_ns = self._publish_pose(item, compute_s, result)
+            self._outbox.put(("pose", item, dequeued_ns, compute_s, result, body, sent_ns))
 
     # -- publishing ---------------------------------------------------------------------------
-    def _publish_loop(self) -> None:
-        while not (self._drain.is_set() and self._outbox.empty()):
-            try:
-                kind, *payload = self._outbox.get(timeout=0.1)
-            except queue.Empty:
-                self.mavlink.heartbeat()
-                continue
-            if kind == "status":
-                self._write_status(payload[0])
-            else:
-                self._publish_pose(*payload)
-            self.mavlink.heartbeat()
-
-    def _publish_pose(self, item: Received, dequeued_ns: int, compute_s: float, r: OdometryResult) -> None:
+    def _publish_pose(self, item: Received, compute_s: float, r: OdometryResult) -> tuple[BodyOdometry, int]:
+        """ODOMETRY to the autopilot and the pose on Zenoh; returns what went to MAVLink and when."""
         lost = r.quality < 0
         self.tracking = "lost" if lost else "ok"
         self.reset_counter = r.reset_counter
@@ -225,6 +216,23 @@ class OnboardProcess:
         sent_ns = time.time_ns()
         self._latency.append((sent_ns - item.received_ns) / 1e9)
         self._compute.append(compute_s)
+        return body, sent_ns
+
+    def _record_loop(self) -> None:
+        while not (self._drain.is_set() and self._outbox.empty()):
+            try:
+                kind, *payload = self._outbox.get(timeout=0.1)
+            except queue.Empty:
+                self.mavlink.heartbeat()
+                continue
+            if kind == "status":
+                self._write_status(payload[0])
+            else:
+                self._record_pose(*payload)
+            self.mavlink.heartbeat()
+
+    def _record_pose(self, item: Received, dequeued_ns: int, compute_s: float, r: OdometryResult,
+                     body: BodyOdometry, sent_ns: int) -> None:
         if self.flight_log is not None:
             self.flight_log.pose(r.stamp_ns, r.T_world_cam, {
                 "stamp_ns": r.stamp_ns, "quality": r.quality, "mavlink_quality": mavlink_quality(r.quality),

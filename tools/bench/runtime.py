@@ -1,18 +1,24 @@
 """Onboard runtime: end-to-end latency and the cost of the transport (2 cores, loopback).
 
-1. End to end: the simulated drone flight (640x480 gray, 20 Hz) replayed in real time over Zenoh
-   into the onboard process (real odometry) and out over MAVLink/UDP to a pymavlink receiver.
-   Per frame: published -> received by the onboard process -> dequeued -> estimate done ->
-   ODOMETRY received; p50 / p99 of each stage and of the transport alone (total - estimator).
-2. The transport alone: 10 Hz 640x480 frames from a separate publisher process into the onboard
-   process with a pass-through estimator (identity pose, no compute), CPU time of this process.
+Deployed, the camera driver, the onboard process and the autopilot are separate programs; so here:
+the publisher is ``lsg replay`` (a child process, real time), the autopilot a MAVLink receiver
+(``python -m tools.mavlink_listener``, a child process), and this process runs only the onboard
+process (so that its CPU use is measured alone).
 
-    python -m tools.bench.runtime [--frames N]
+1. End to end: the simulated drone flight (640x480 gray, 20 Hz) with the real odometry. Per frame:
+   published -> received by the onboard process -> dequeued -> estimate done -> ODOMETRY received;
+   p50 / p99 of each stage and of the transport alone (total - estimator - queue wait).
+2. The transport alone: 10 Hz 640x480 frames with a pass-through estimator (identity pose, no
+   compute): latency, and the CPU time of the onboard side.
+
+    python -m tools.bench.runtime [--frames N] [key.sub=value ...]
 """
 from __future__ import annotations
 
 import argparse
+import json
 import resource
+import signal
 import subprocess
 import sys
 import tempfile
@@ -21,15 +27,10 @@ from pathlib import Path
 
 import numpy as np
 
-from onboard.config import ZenohConfig, load_config
+from onboard.config import load_config
 from onboard.frontend.odometry import OdometryResult, StereoOdometry
-from onboard.io.mcap_log import McapLogReader
-from onboard.runtime.messages import FrameMessage, encode_frame
-from onboard.runtime.transport import keys, open_session
 from onboard.runtime.flight_log import read_flight_log
 from onboard.runtime.process import OnboardProcess
-from tools.mavlink_listener import MavlinkListener
-from tools.replay import replay
 from tools.sim.simulator import record_simulation
 
 REPO = Path(__file__).resolve().parents[2]
@@ -51,48 +52,58 @@ def _percentiles(ms) -> str:
     return f"{np.percentile(ms, 50):.2f} | {np.percentile(ms, 99):.2f}"
 
 
-def _publish_encoded(payloads: list[tuple[int, bytes]], rate_hz: float) -> list[tuple[int, int]]:
-    """Publish pre-encoded frames at ``rate_hz`` (no reading or encoding on the way): (stamp, wall ns) sent."""
-    session = open_session(ZenohConfig(connect=[ENDPOINT]))
-    pub = session.declare_publisher(keys("drone")["stereo"])
-    while not pub.matching_status.matching:
-        time.sleep(0.01)
-    sent, t0 = [], time.perf_counter()
-    for i, (stamp, payload) in enumerate(payloads):
-        time.sleep(max(0.0, t0 + i / rate_hz - time.perf_counter()))
-        sent.append((stamp, time.time_ns()))
-        pub.put(payload)
-    pub.undeclare()
-    session.close()
-    return sent
+def _child(cmd: list[str], ready: str | None = None) -> subprocess.Popen:
+    """Start ``python -m ...`` as a child; with ``ready``, wait until it prints that line."""
+    proc = subprocess.Popen([sys.executable, "-m", *cmd], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    while ready is not None:
+        line = proc.stdout.readline()
+        if not line:
+            raise RuntimeError(f"{' '.join(cmd)} exited before it was ready")
+        if line.strip() == ready:
+            break
+    return proc
 
 
-def _run(cfg, estimator, log: Path, flight: Path, rate: float, publisher: str):
-    """publisher: 'replay' (lsg replay's code in this process), 'external' (lsg replay, another process) or
-    'encoded' (pre-encoded frames from this process, at the rig's rate)."""
-    listener = MavlinkListener(f"udpin:127.0.0.1:{MAVLINK}").start()
+def scheduler_stalls(seconds: float = 10.0) -> np.ndarray:
+    """How late this machine wakes a thread: overshoot (ms) of each 1 ms sleep over ``seconds``, idle. On a
+    shared virtual machine the tail of this (the VM descheduled) bounds every latency tail measured here."""
+    late, end = [], time.perf_counter() + seconds
+    while time.perf_counter() < end:
+        t = time.perf_counter()
+        time.sleep(0.001)
+        late.append((time.perf_counter() - t - 0.001) * 1e3)
+    return np.asarray(late)
+
+
+def _jsonl(path: Path) -> list[dict]:
+    return [json.loads(line) for line in path.read_text().splitlines()]
+
+
+def _run(cfg, estimator, tmp: Path, name: str, flight: Path):
+    """Onboard process in this process, ``lsg replay`` and the MAVLink receiver as child processes.
+    Returns (final status, flight-log path, ODOMETRY messages received, {stamp_ns: published ns}, CPU s, wall s)."""
+    received, published, log = tmp / f"{name}-mavlink.jsonl", tmp / f"{name}-published.jsonl", tmp / f"{name}.mcap"
+    listener = _child(["tools.mavlink_listener", f"udpin:127.0.0.1:{MAVLINK}", "--out", str(received)], "listening")
     process = OnboardProcess(cfg, estimator, log_path=log).start()
     cpu0 = resource.getrusage(resource.RUSAGE_SELF)
     t0 = time.perf_counter()
-    published = []
     try:
-        if publisher == "external":
-            subprocess.run([sys.executable, "-m", "tools.cli", "replay", str(flight), "--rate", str(rate),
-                            "--connect", ENDPOINT], check=True, capture_output=True)
-        elif publisher == "encoded":
-            payloads = [(f.stamp_ns, encode_frame(FrameMessage(f.stamp_ns, f.left, f.right)))
-                        for f in McapLogReader(flight)]
-            published = _publish_encoded(payloads, cfg.rig.rate_hz)
-        else:
-            published = replay(flight, ZenohConfig(connect=[ENDPOINT]), rate=rate, wait_for_subscriber_s=10)["published"]
+        replay = _child(["tools.cli", "replay", str(flight), "--rate", "1", "--connect", ENDPOINT,
+                         "--wait-for-subscriber", "10", "--published", str(published)])
+        out, _ = replay.communicate()
+        if replay.returncode != 0:
+            raise RuntimeError(f"lsg replay failed:\n{out}")
         time.sleep(1.0)
     finally:
         wall = time.perf_counter() - t0
         cpu1 = resource.getrusage(resource.RUSAGE_SELF)
         final = process.stop()
-        listener.stop()
+        listener.send_signal(signal.SIGTERM)
+        listener.communicate(timeout=10)
     cpu = (cpu1.ru_utime - cpu0.ru_utime) + (cpu1.ru_stime - cpu0.ru_stime)
-    return final, listener, published, cpu, wall
+    odometry = [m for m in _jsonl(received) if m["mavpackettype"] == "ODOMETRY"]
+    sent = {r["stamp_ns"] // 1000: r["published_ns"] for r in _jsonl(published)}
+    return final, log, odometry, sent, cpu, wall
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -100,28 +111,34 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--frames", type=int, default=400)
     p.add_argument("overrides", nargs="*", metavar="key.sub=value", help="config overrides of the end-to-end run")
     a = p.parse_args(argv)
-    tmp = Path(tempfile.mkdtemp(prefix="lsg-bench-runtime-"))
-    over = [f"sim.trajectory.num_frames={a.frames}", f"zenoh.listen=['{ENDPOINT}']",
+    with tempfile.TemporaryDirectory(prefix="lsg-bench-runtime-") as tmp:
+        _bench(Path(tmp), a.frames, a.overrides)
+
+
+def _bench(tmp: Path, frames: int, overrides: list[str]) -> None:
+    over = [f"sim.trajectory.num_frames={frames}", f"zenoh.listen=['{ENDPOINT}']",
             f"mavlink.connection=udpout:127.0.0.1:{MAVLINK}"]
-    cfg = load_config(REPO / "configs" / "sim_indoor.yaml", [*over, *a.overrides])
+    cfg = load_config(REPO / "configs" / "sim_indoor.yaml", [*over, *overrides])
     flight = tmp / "flight.mcap"
     record_simulation(cfg, flight)
+    late = scheduler_stalls()
+    print(f"this machine, idle, 1 ms sleeps: overshoot p50 {np.percentile(late, 50):.2f} / p99 "
+          f"{np.percentile(late, 99):.2f} / max {late.max():.1f} ms; {100 * np.mean(late > 5):.2f} % late by > 5 ms\n")
 
-    final, listener, published, _, _ = _run(cfg, StereoOdometry(cfg), tmp / "e2e.mcap", flight, 1.0, "replay")
-    records = {r["stamp_ns"] // 1000: r for r in read_flight_log(tmp / "e2e.mcap")["/slam/odometry"]}
-    sent = {s // 1000: w for s, w in published}
+    final, log, odometry, sent, _, _ = _run(cfg, StereoOdometry(cfg), tmp, "e2e", flight)
+    records = {r["stamp_ns"] // 1000: r for r in read_flight_log(log)["/slam/odometry"]}
     rows = []
-    for m in listener.of_type("ODOMETRY"):
+    for m in odometry:
         r = records.get(m["time_usec"])
         if r is None or m["time_usec"] not in sent:
             continue
         pub = sent[m["time_usec"]]
         rows.append(((r["received_ns"] - pub) / 1e6, r["queue_ms"], r["compute_ms"],
-                     (m["received_ns"] - r["sent_ns"]) / 1e6 + (r["sent_ns"] - r["received_ns"]) / 1e6
-                     - r["queue_ms"] - r["compute_ms"], (m["received_ns"] - pub) / 1e6))
+                     (m["received_ns"] - r["received_ns"]) / 1e6 - r["queue_ms"] - r["compute_ms"],
+                     (m["received_ns"] - pub) / 1e6))
     rows = np.array(rows)
     total, compute = rows[:, 4], rows[:, 2]
-    print(f"end to end, {len(rows)} of {a.frames} frames with a pose (dropped {final['frames']['dropped_queue']}), "
+    print(f"end to end, {len(rows)} of {frames} frames with a pose (dropped {final['frames']['dropped_queue']}), "
           f"20 Hz 640x480 gray, real odometry\n")
     print("| stage | p50 ms | p99 ms |")
     print("|---|---|---|")
@@ -132,18 +149,14 @@ def main(argv: list[str] | None = None) -> None:
     print(f"| total: published -> ODOMETRY received | {_percentiles(total)} |")
     print(f"| transport added (total - estimator - queue wait) | {_percentiles(total - compute - rows[:, 1])} |")
 
-    cfg10 = load_config(REPO / "configs" / "sim_indoor.yaml", [*over, "rig.rate_hz=10", "sim.trajectory.num_frames=100"])
+    cfg10 = load_config(REPO / "configs" / "sim_indoor.yaml", [*over, "rig.rate_hz=10", "sim.trajectory.num_frames=300"])
     flight10 = tmp / "flight10.mcap"
     record_simulation(cfg10, flight10, with_depth=False)
-    _, listener, published, _, _ = _run(cfg10, PassThrough(), tmp / "passthrough.mcap", flight10, 1.0, "encoded")
-    sent = {s // 1000: w for s, w in published}
-    alone = [(m["received_ns"] - sent[m["time_usec"]]) / 1e6 for m in listener.of_type("ODOMETRY")
-             if m["time_usec"] in sent]
-    print(f"\ntransport alone (pass-through estimator, 10 Hz, pre-encoded frames): published -> ODOMETRY "
-          f"received p50 | p99 = {_percentiles(alone)} ms over {len(alone)} frames")
-    final, listener, _, cpu, wall = _run(cfg10, PassThrough(), tmp / "transport.mcap", flight10, 1.0, "external")
-    print(f"transport alone: {final['frames']['processed']} frames of 640x480 gray stereo at 10 Hz from another "
-          f"process, pass-through estimator, {len(listener.of_type('ODOMETRY'))} ODOMETRY received")
+    final, _, odometry, sent, cpu, wall = _run(cfg10, PassThrough(), tmp, "transport", flight10)
+    alone = np.array([(m["received_ns"] - sent[m["time_usec"]]) / 1e6 for m in odometry if m["time_usec"] in sent])
+    print(f"\ntransport alone (pass-through estimator, 10 Hz 640x480 gray): {final['frames']['processed']} frames, "
+          f"{len(odometry)} ODOMETRY received, published -> ODOMETRY received p50 | p99 = {_percentiles(alone)} ms, "
+          f"{100 * np.mean(alone > 5):.1f} % of frames over 5 ms")
     print(f"CPU of the onboard side: {100 * cpu / wall:.1f} % of one core ({cpu:.2f} s over {wall:.1f} s)")
 
 
