@@ -60,6 +60,11 @@ class Features:
     def __len__(self) -> int:
         return len(self.keypoints)
 
+    def select(self, rows: np.ndarray) -> "Features":
+        """The keypoints at ``rows`` (same image, same descriptor map)."""
+        return Features(self.keypoints[rows], self.scores[rows], self.descriptors[rows], self.image_size,
+                        self.descriptor_map)
+
 
 @dataclass(frozen=True)
 class Matches:

@@ -70,10 +70,9 @@ class _Keyframe:
     image: np.ndarray  # gray (H, W) uint8
     T_world_cam: np.ndarray
     depth: np.ndarray  # (H, W) float32 m, 0 = invalid
-    features: Features
-    points: np.ndarray  # (N, 3) keyframe-camera points of the features with depth (N <= len(features))
+    features: Features  # the N keypoints that have stereo depth (what later frames are matched to)
+    points: np.ndarray  # (N, 3) their keyframe-camera points
     uv: np.ndarray  # (N, 2) their pixels
-    feature_index: np.ndarray  # (N,) their rows in ``features``
 
 
 @dataclass
@@ -289,13 +288,10 @@ class StereoOdometry:
         return float(np.linalg.norm(T_world_cam[:3, 3] - self._last[:3, 3])) > self.cfg.odometry.max_step_m
 
     def _lightglue_pnp(self, kf: _Keyframe, features: Features) -> Optional[PriorPose]:
-        """LightGlue of ``features`` against the keyframe's, PnP on the matches that have keyframe depth."""
+        """LightGlue of ``features`` against the keyframe's keypoints with depth (only those can pose the frame,
+        and fewer keypoints make LightGlue cheaper), PnP on the matches."""
         matches = self._timed("lightglue", self.matcher.match, kf.features, features)
-        row_to_point = np.full(len(kf.features), -1)
-        row_to_point[kf.feature_index] = np.arange(len(kf.feature_index))
-        point = row_to_point[matches.index0]
-        has_3d = point >= 0
-        return self._timed("pnp", solve_pnp, kf.points[point[has_3d]], features.keypoints[matches.index1[has_3d]],
+        return self._timed("pnp", solve_pnp, kf.points[matches.index0], features.keypoints[matches.index1],
                            self.intrinsics, self.cfg.prior_pose)
 
     def _new_keyframe(self, gray: np.ndarray, T_world_cam: np.ndarray, features: Features,
@@ -304,7 +300,7 @@ class StereoOdometry:
         d = _depth_at(depth, features.keypoints)
         rows = np.nonzero((d > 0) & (d < self.cfg.odometry.max_point_depth_m))[0]
         uv = features.keypoints[rows].astype(np.float64)
-        return _Keyframe(gray, T_world_cam, depth, features, self.intrinsics.unproject(uv, d[rows]), uv, rows)
+        return _Keyframe(gray, T_world_cam, depth, features.select(rows), self.intrinsics.unproject(uv, d[rows]), uv)
 
     def _make_keyframe(self, frame: StereoFrame, gray: np.ndarray, T_world_cam: np.ndarray,
                        features: Optional[Features] = None, depth: Optional[np.ndarray] = None) -> None:
