@@ -28,8 +28,11 @@ submap:
 # Driving at 10 Hz: the near road moves tens of pixels per frame and KLT keeps only the farther
 # points, so frames track on fewer points and keyframes are made every 2 m
 # (python -m tools.bench.odometry: urban drift 0.47 % on 300 frames with these, 0.51 % with the
-# drone defaults at a third of the frame rate).
+# drone defaults at a third of the frame rate). A 15 px KLT window follows the road's perspective
+# change better than 21 px: on the urban flight's 1000 frames 311 keyframes instead of 381, drift
+# 0.96 % instead of 1.13 %, ATE 0.95 m instead of 1.92 m (11 px: 297 keyframes, 1.27 %, 1.61 m).
 odometry:
   min_tracked: 40
   min_tracked_ratio: 0.1
   max_translation_m: 2.0
+  klt_window_px: 15

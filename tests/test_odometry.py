@@ -31,9 +31,12 @@ def _relative_error(T_a, T_b):
     return float(np.linalg.norm(d[:3, 3])), rotation_angle_deg(d[:3, :3])
 
 
-def test_poses_follow_ground_truth_with_keyframes_along_the_way(indoor_frames):
-    cfg, frames = indoor_frames
+@pytest.mark.parametrize("klt_window", [21, 15])
+def test_poses_follow_ground_truth_with_keyframes_along_the_way(indoor_frames, klt_window):
+    _, frames = indoor_frames
+    cfg = _indoor(40, f"odometry.klt_window_px={klt_window}")
     odo = StereoOdometry(cfg, initial_pose=frames[0].T_world_cam)
+    assert odo.klt.params["winSize"] == (klt_window, klt_window)
     results = [odo.process(f) for f in frames]
     assert results[0].method == "init" and results[0].is_keyframe
     assert sum(r.is_keyframe for r in results) >= 2, "the flight moves far enough for a second keyframe"

@@ -20,7 +20,7 @@ class KltTracks:
 
 
 class KltTracker:
-    """Tracks points from a reference image to new images (21x21 window, 3 pyramid levels)."""
+    """Tracks points from a reference image to new images (a window x window search window, 3 pyramid levels)."""
 
     def __init__(self, window: int = 21, levels: int = 3, fb_max_px: float = 1.0):
         self.params = dict(winSize=(window, window), maxLevel=levels,

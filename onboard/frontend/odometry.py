@@ -136,7 +136,7 @@ class StereoOdometry:
         self.extractor, self.matcher = self._executor.submit(
             lambda: (extractor or AlikedExtractor(cfg.features, models),
                      matcher or LightGlueMatcher(cfg.features, models))).result()
-        self.klt = KltTracker()
+        self.klt = KltTracker(window=cfg.odometry.klt_window_px)
         self.initial_pose = np.asarray(initial_pose, dtype=np.float64)
         self.reset_counter = 0
         self.stats = OdometryStats()
