@@ -56,6 +56,24 @@ def test_an_image_size_off_the_32_grid_is_padded_and_keypoints_stay_consistent(e
     assert np.mean(d < 1.0) > 0.6
 
 
+def test_detection_at_a_reduced_scale_gives_full_resolution_keypoints_and_descriptor_map(extractor):
+    image = _photo()
+    small = AlikedExtractor(FeatureConfig(detect_scale=0.75))
+    full, part = extractor.extract(image, with_descriptor_map=True), small.extract(image, with_descriptor_map=True)
+    assert part.image_size == (640, 480) and 400 <= len(part) <= 512
+    assert part.keypoints.min() >= 0 and part.keypoints[:, 0].max() <= 639 and part.keypoints[:, 1].max() <= 479
+    # the same corners are found at the same full-resolution pixels (a wrong scale or offset moves them by pixels)
+    d = np.linalg.norm(part.keypoints[:, None] - full.keypoints[None], axis=2).min(axis=1)
+    assert np.mean(d < 1.5) > 0.6 and np.median(d) < 1.0
+    # the dense map is read at full-resolution points: it agrees with the full-scale map there
+    pts = full.keypoints[:200]
+    a, b = full.descriptor_map.sample(pts), part.descriptor_map.sample(pts)
+    cosine = np.sum(a * b, axis=1) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1))
+    shifted = part.descriptor_map.sample(pts + 4.0)
+    cosine_shifted = np.sum(a * shifted, axis=1) / (np.linalg.norm(a, axis=1) * np.linalg.norm(shifted, axis=1))
+    assert np.median(cosine) > 0.9 and np.median(cosine) > np.median(cosine_shifted) + 0.05
+
+
 def test_lightglue_matches_a_translated_image_with_the_right_shift(extractor, matcher):
     image = _photo()
     shifted = np.roll(image, (9, -14), axis=(0, 1))

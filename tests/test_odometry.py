@@ -31,13 +31,17 @@ def _relative_error(T_a, T_b):
     return float(np.linalg.norm(d[:3, 3])), rotation_angle_deg(d[:3, :3])
 
 
-@pytest.mark.parametrize("klt_window", [21, 15])
-def test_poses_follow_ground_truth_with_keyframes_along_the_way(indoor_frames, klt_window):
+@pytest.mark.parametrize("klt_window, detect_scale", [(21, 1.0), (15, 0.625)])  # defaults, configs/kitti.yaml's
+def test_poses_follow_ground_truth_with_keyframes_along_the_way(indoor_frames, klt_window, detect_scale):
     _, frames = indoor_frames
-    cfg = _indoor(40, f"odometry.klt_window_px={klt_window}")
+    cfg = _indoor(40, f"odometry.klt_window_px={klt_window}", f"features.detect_scale={detect_scale}")
     odo = StereoOdometry(cfg, initial_pose=frames[0].T_world_cam)
     assert odo.klt.params["winSize"] == (klt_window, klt_window)
     results = [odo.process(f) for f in frames]
+    odo.close()
+    # every keyframe after the first is counted under the reason it was made for
+    assert sum(odo.stats.keyframe_reasons.values()) == odo.stats.keyframes - 1
+    assert set(odo.stats.keyframe_reasons) <= {"few tracked", "tracked ratio", "translation", "rotation", "weak klt"}
     assert results[0].method == "init" and results[0].is_keyframe
     assert sum(r.is_keyframe for r in results) >= 2, "the flight moves far enough for a second keyframe"
     assert {r.method for r in results[1:]} <= {"klt", "keyframe", "gicp"}

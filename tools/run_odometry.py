@@ -72,6 +72,7 @@ def run_odometry(frames: Iterable[StereoFrame], cfg: Config, out_dir: str | Path
         "name": name,
         "frames": len(results),
         "keyframes": odometry.stats.keyframes,
+        "keyframe_reasons": dict(odometry.stats.keyframe_reasons),
         "gicp_fallbacks": odometry.stats.gicp,
         "reinitialisations": odometry.reset_counter,
         "latency": latency_summary(results),
@@ -97,6 +98,8 @@ def format_summary(s: dict) -> str:
     lat = s["latency"]
     lines = [f"{s['name']}: {s['frames']} frames, {s['keyframes']} keyframes, {s['gicp_fallbacks']} GICP fallbacks, "
              f"{s['reinitialisations']} re-initialisations"]
+    if s.get("keyframe_reasons"):
+        lines.append("  keyframes made for: " + ", ".join(f"{k} {v}" for k, v in s["keyframe_reasons"].items()))
     if "ate_rmse_m" in s:
         kitti = s["kitti_translation_pct"]
         lines.append(f"  ATE RMSE {s['ate_rmse_m']:.3f} m; KITTI drift "

@@ -10,6 +10,7 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from onboard.config import FeatureConfig
@@ -30,14 +31,17 @@ class DescriptorMap:
     components: tuple[np.ndarray, ...]
     offset: tuple[int, int]  # (x, y) in the padded grid
     padded_size: tuple[int, int]  # (width, height)
+    scale: float = 1.0  # the map's grid is the image resized by this factor (``features.detect_scale``)
 
     def sample(self, points: np.ndarray) -> np.ndarray:
-        """Descriptors at sub-pixel image points (P, 2) (x, y) -> (P, D) float32, bilinear, zero outside."""
+        """Descriptors at sub-pixel image points (P, 2) (x, y), full-resolution pixels -> (P, D) float32,
+        bilinear, zero outside."""
         import torch
 
         from onboard.frontend.descriptor_map import sample_descriptors
 
-        xy = torch.from_numpy(np.asarray(points, dtype=np.float32) + np.float32(self.offset))
+        xy = _to_detection_grid(np.asarray(points, dtype=np.float32), self.scale) + np.float32(self.offset)
+        xy = torch.from_numpy(xy)
         comps = [torch.from_numpy(c) for c in self.components]
         with torch.no_grad():
             return sample_descriptors(comps, xy, self.padded_size[1], self.padded_size[0]).numpy()
@@ -76,6 +80,17 @@ class Matches:
 
     def __len__(self) -> int:
         return len(self.index0)
+
+
+def _to_detection_grid(points: np.ndarray, scale: float) -> np.ndarray:
+    """Full-resolution pixel (x, y) -> the pixel of the image resized by ``scale`` (pixel centres map to
+    pixel centres, as cv2.resize does)."""
+    return ((points + 0.5) * np.float32(scale) - 0.5).astype(np.float32)
+
+
+def _from_detection_grid(points: np.ndarray, scale: float) -> np.ndarray:
+    """Inverse of :func:`_to_detection_grid`."""
+    return ((points + 0.5) / np.float32(scale) - 0.5).astype(np.float32)
 
 
 def normalize_keypoints(keypoints: np.ndarray, width: int, height: int) -> np.ndarray:
@@ -123,12 +138,18 @@ class AlikedExtractor:
         self.session = _session(models_dir / f"aliked-n16-k{cfg.max_keypoints}.onnx", _threads(cfg.threads))
 
     def extract(self, image: np.ndarray, with_descriptor_map: bool = False) -> Features:
-        """image: (H, W) gray or (H, W, 3) RGB, uint8 or float in [0, 1], any size (padded to multiples of 32
-        by edge replication around the centre, as kornia does)."""
+        """image: (H, W) gray or (H, W, 3) RGB, uint8 or float in [0, 1], any size (resized by
+        ``cfg.detect_scale``, then padded to multiples of 32 by edge replication around the centre, as kornia
+        does). Keypoints come back in the pixels of ``image``."""
         if image.ndim == 2:
             image = np.repeat(image[:, :, None], 3, axis=2)
         if image.ndim != 3 or image.shape[2] != 3:
             raise ValueError(f"expected a (H, W) or (H, W, 3) image, got shape {image.shape}")
+        full_height, full_width = image.shape[:2]
+        scale = self.cfg.detect_scale
+        if scale != 1.0:
+            size = (max(1, round(full_width * scale)), max(1, round(full_height * scale)))
+            image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
         pixels = image.astype(np.float32) / 255.0 if image.dtype == np.uint8 else image.astype(np.float32)
         height, width = pixels.shape[:2]
         pad_h, pad_w = -height % 32, -width % 32
@@ -140,10 +161,14 @@ class AlikedExtractor:
         keypoints = got[0] - np.array([left, top], dtype=np.float32)
         keep = ((got[1] > self.cfg.min_score) & (keypoints[:, 0] >= 0) & (keypoints[:, 1] >= 0)
                 & (keypoints[:, 0] <= width - 1) & (keypoints[:, 1] <= height - 1))
+        keypoints = keypoints[keep]
+        if scale != 1.0:
+            keypoints = np.clip(_from_detection_grid(keypoints, scale), 0,
+                                np.array([full_width - 1, full_height - 1], np.float32))
         descriptor_map = None
         if with_descriptor_map:
-            descriptor_map = DescriptorMap(tuple(got[3:]), (left, top), (width + pad_w, height + pad_h))
-        return Features(keypoints[keep], got[1][keep], got[2][keep], (width, height), descriptor_map)
+            descriptor_map = DescriptorMap(tuple(got[3:]), (left, top), (width + pad_w, height + pad_h), scale)
+        return Features(keypoints, got[1][keep], got[2][keep], (full_width, full_height), descriptor_map)
 
 
 class LightGlueMatcher:

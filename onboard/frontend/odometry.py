@@ -90,6 +90,8 @@ class OdometryStats:
     keyframes: int = 0
     gicp: int = 0
     stage_s: dict[str, float] = field(default_factory=dict)
+    # why keyframes were made: 'few tracked', 'tracked ratio', 'translation', 'rotation', 'weak klt'
+    keyframe_reasons: dict[str, int] = field(default_factory=dict)
 
     def add(self, stage: str, seconds: float) -> None:
         self.stage_s[stage] = self.stage_s.get(stage, 0.0) + seconds
@@ -163,16 +165,21 @@ class StereoOdometry:
         klt_ok = klt is not None and self._acceptable(klt)
         klt_pose = kf.T_world_cam @ klt.T_kf_cur if klt_ok else None
         if klt_ok and klt.inliers >= self.cfg.prior_pose.min_inliers:
-            if not self._needs_keyframe(klt.T_kf_cur, tracked):
+            reason = self._keyframe_reason(klt.T_kf_cur, tracked)
+            if reason is None:
                 return self._result(frame, klt_pose, klt.quality, "klt", False, klt.inliers, start, tracked)
             if self.cfg.odometry.async_keyframes:
                 # the KLT pose goes out now; the keyframe (ALIKED, depth, LightGlue) is built in the background
                 if self._background is None:
+                    self._count_reason(reason)
                     self._background = self._executor.submit(self._background_keyframe, frame, gray, kf, klt_pose)
                     return self._result(frame, klt_pose, klt.quality, "klt", True, klt.inliers, start, tracked)
                 if tracked < self.cfg.odometry.min_tracked:
                     self._adopt_background_keyframe(wait=True)  # frames outran the worker: let it finish first
                 return self._result(frame, klt_pose, klt.quality, "klt", False, klt.inliers, start, tracked)
+        else:
+            reason = "weak klt"
+        self._count_reason(reason)
         # a keyframe now: LightGlue + PnP against the keyframe, else the KLT pose, else GICP, else lost
         if self._adopt_background_keyframe(wait=True):
             kf = self._keyframe
@@ -277,12 +284,22 @@ class StereoOdometry:
         return prior.quality >= self.cfg.odometry.min_quality and not self._jumped(self._keyframe.T_world_cam
                                                                                     @ prior.T_kf_cur)
 
-    def _needs_keyframe(self, T_kf_cur: np.ndarray, tracked: int) -> bool:
+    def _keyframe_reason(self, T_kf_cur: np.ndarray, tracked: int) -> Optional[str]:
+        """Why the frame at ``T_kf_cur`` (from the keyframe) with ``tracked`` points needs a keyframe; None if not."""
         o = self.cfg.odometry
-        kf_points = len(self._keyframe.points)
-        return (tracked < o.min_tracked or tracked < o.min_tracked_ratio * kf_points
-                or np.linalg.norm(T_kf_cur[:3, 3]) > o.max_translation_m
-                or rotation_angle_deg(T_kf_cur[:3, :3]) > o.max_rotation_deg)
+        if tracked < o.min_tracked:
+            return "few tracked"
+        if tracked < o.min_tracked_ratio * len(self._keyframe.points):
+            return "tracked ratio"
+        if np.linalg.norm(T_kf_cur[:3, 3]) > o.max_translation_m:
+            return "translation"
+        if rotation_angle_deg(T_kf_cur[:3, :3]) > o.max_rotation_deg:
+            return "rotation"
+        return None
+
+    def _count_reason(self, reason: str) -> None:
+        with self._stats_lock:
+            self.stats.keyframe_reasons[reason] = self.stats.keyframe_reasons.get(reason, 0) + 1
 
     def _jumped(self, T_world_cam: np.ndarray) -> bool:
         return float(np.linalg.norm(T_world_cam[:3, 3] - self._last[:3, 3])) > self.cfg.odometry.max_step_m

@@ -37,6 +37,10 @@ def main() -> None:
         ("keypoints + matching per keyframe (sum of medians)", None),
     ]
     rows[2] = (rows[2][0], (rows[0][1][0] + rows[1][1][0], rows[0][1][1] + rows[1][1][1]))
+    scaled = AlikedExtractor(FeatureConfig(detect_scale=0.625))  # configs/kitti.yaml's
+    small = median_p90_ms(lambda: scaled.extract(b_img), 10)
+    rows += [("ALIKED-n16 at features.detect_scale 0.625 (400x300)", small),
+             ("the same + matching per keyframe (sum of medians)", (small[0] + rows[1][1][0], small[1] + rows[1][1][1]))]
     image = torch.from_numpy(np.repeat(b_img[None], 3, 0) / 255.0).float()[None]
     from kornia.feature import ALIKED
 
