@@ -131,7 +131,8 @@ class OdometryConfig(_Section):
     max_translation_m: float = Field(default=1.0, gt=0, description="distance from the keyframe that makes a keyframe")
     max_rotation_deg: float = Field(default=10.0, gt=0, description="rotation from the keyframe that makes a keyframe")
     min_quality: float = Field(default=0.05, ge=0, le=1, description="a prior pose of lower quality is a loss")
-    max_step_m: float = Field(default=3.0, gt=0, description="a jump larger than this between frames is a loss")
+    max_step_m: float = Field(default=3.0, gt=0, description="a jump larger than this per frame interval "
+                              "(1 / rig.rate_hz; frames dropped upstream widen it) is a loss")
     max_point_depth_m: float = Field(default=30.0, gt=0, description="keyframe points farther away are not used")
     klt_window_px: int = Field(default=21, ge=5, le=63, description="KLT window side (pixels); smaller windows "
                                "follow a road's perspective change better, larger ones survive blur")

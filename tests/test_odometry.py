@@ -71,6 +71,32 @@ def test_a_blank_frame_is_a_loss_that_reinitialises_and_counts(indoor_frames):
     assert after[-1].reset_counter == odo.reset_counter <= 3
 
 
+def test_dropped_frames_widen_the_guess_and_the_allowed_step_by_their_time(indoor_frames):
+    _, frames = indoor_frames
+    # 0.1 m per frame interval: the six intervals from frame 9 to 16 move more than that
+    cfg = _indoor(40, "odometry.max_step_m=0.1")
+    moved = np.linalg.norm(frames[16].T_world_cam[:3, 3] - frames[9].T_world_cam[:3, 3])
+    assert 0.1 < moved < 0.6
+    odo = StereoOdometry(cfg, initial_pose=frames[0].T_world_cam)
+    for f in frames[:10]:
+        odo.process(f)
+    # frames 10-15 never arrive: frame 16 is a step of six intervals, tracked, not a jump
+    r = odo.process(frames[16])
+    assert r.method != "lost" and _relative_error(frames[16].T_world_cam, r.T_world_cam)[0] < 0.03
+    odo.close()
+    # a blank frame after the gap is lost: its pose is the guess, carried over the six intervals
+    odo = StereoOdometry(cfg, initial_pose=frames[0].T_world_cam)
+    for f in frames[:10]:
+        odo.process(f)
+    skipped = frames[16]
+    blank = type(skipped)(skipped.index, skipped.stamp_ns, np.zeros_like(skipped.left), np.zeros_like(skipped.right),
+                          skipped.calibration)
+    lost = odo.process(blank)
+    assert lost.method == "lost"
+    assert _relative_error(frames[16].T_world_cam, lost.T_world_cam)[0] < 0.25 * moved
+    odo.close()
+
+
 def test_run_writes_tum_kitti_and_a_report(tmp_path, indoor_frames):
     cfg, frames = indoor_frames
     summary = run_odometry(frames[:15], cfg, tmp_path, name="indoor-15")

@@ -4,7 +4,8 @@
   previous keyframe with LightGlue; its pose is PnP + RANSAC on those matches (GICP of the depth
   clouds when inliers are few).
 - Frames between keyframes: the keyframe's 3D points are tracked frame to frame by KLT (the search
-  starts at their projection under a constant-velocity guess) and the pose is PnP against the
+  starts at their projection under a constant-velocity guess, in time: frames dropped upstream make
+  the step longer) and the pose is PnP against the
   keyframe; no network and no stereo depth on these frames.
 - A new keyframe when the tracked points fall under ``min_tracked`` / ``min_tracked_ratio``, or
   the camera moved ``max_translation_m`` / ``max_rotation_deg`` from the keyframe. With
@@ -14,7 +15,8 @@
   ``prior_pose.min_inliers`` inliers) the keyframe is made at once: LightGlue + PnP, else the KLT
   pose if there is one, else GICP of the two depth clouds (last: along a street GICP slides, PnP
   on a few points does not).
-- Loss: no pose, a pose of quality under ``min_quality``, or a jump over ``max_step_m``. The
+- Loss: no pose, a pose of quality under ``min_quality``, or a jump over ``max_step_m`` (per frame
+  interval of ``rig.rate_hz``: a gap of dropped frames allows a longer step). The
   odometry then re-initialises at the frame (constant-velocity guess, a new keyframe) and counts
   it in ``reset_counter`` (MAVLink ODOMETRY's reset_counter).
 
@@ -36,12 +38,15 @@ import numpy as np
 from ..config import Config
 from ..depth.stereo import StereoDepth, make_stereo_depth, to_gray
 from ..geometry.camera import StereoCalibration
-from ..geometry.se3 import inverse, rotation_angle_deg
+from ..geometry.se3 import inverse, rotation_angle_deg, se3_exp, se3_log
 from ..io.errors import log
 from ..io.frames import StereoFrame
 from .features import REPO_MODELS, AlikedExtractor, Features, LightGlueMatcher
 from .klt import KltTracker
 from .prior_pose import PriorPose, register_depth, solve_pnp
+
+
+MAX_EXTRAPOLATION_S = 1.0  # a longer gap between frames is bridged by one second of constant velocity
 
 
 @dataclass(frozen=True)
@@ -145,7 +150,9 @@ class StereoOdometry:
         self._keyframe: Optional[_Keyframe] = None
         self._track: Optional[_Track] = None
         self._last: Optional[np.ndarray] = None  # T_world_cam of the previous frame
-        self._velocity = np.eye(4)  # T_prev_cur of the last step (constant-velocity guess)
+        self._last_stamp_ns = 0
+        self._gap_s = 0.0  # time from the previous frame to the one in work
+        self._velocity = np.zeros(6)  # se(3) twist per second of the last step, camera frame (constant velocity)
         self._background: Optional[Future] = None  # a keyframe being built (async_keyframes)
         self._stats_lock = threading.Lock()
 
@@ -160,7 +167,8 @@ class StereoOdometry:
             return self._result(frame, self.initial_pose, 1.0, "init", True, len(self._keyframe.points), start)
         self._adopt_background_keyframe(wait=False)
         kf = self._keyframe
-        guess = self._last @ self._velocity
+        self._gap_s = max(frame.stamp_ns - self._last_stamp_ns, 0) / 1e9
+        guess = self._last @ se3_exp(self._velocity * min(self._gap_s, MAX_EXTRAPOLATION_S))
         klt, tracked = self._track_frame(gray, inverse(kf.T_world_cam) @ guess)
         klt_ok = klt is not None and self._acceptable(klt)
         klt_pose = kf.T_world_cam @ klt.T_kf_cur if klt_ok else None
@@ -302,7 +310,11 @@ class StereoOdometry:
             self.stats.keyframe_reasons[reason] = self.stats.keyframe_reasons.get(reason, 0) + 1
 
     def _jumped(self, T_world_cam: np.ndarray) -> bool:
-        return float(np.linalg.norm(T_world_cam[:3, 3] - self._last[:3, 3])) > self.cfg.odometry.max_step_m
+        """Whether ``T_world_cam`` is farther from the previous frame than ``max_step_m`` per frame interval of the
+        rig (``rig.rate_hz``): after frames dropped upstream the allowed step grows with the gap."""
+        intervals = max(1.0, self._gap_s * self.cfg.rig.rate_hz)
+        step = float(np.linalg.norm(T_world_cam[:3, 3] - self._last[:3, 3]))
+        return step > self.cfg.odometry.max_step_m * intervals
 
     def _lightglue_pnp(self, kf: _Keyframe, features: Features) -> Optional[PriorPose]:
         """LightGlue of ``features`` against the keyframe's keypoints with depth (only those can pose the frame,
@@ -337,8 +349,10 @@ class StereoOdometry:
     def _result(self, frame: StereoFrame, T_world_cam: np.ndarray, quality: float, method: str,
                 is_keyframe: bool, inliers: int, start: float, tracked: Optional[int] = None) -> OdometryResult:
         if self._last is not None and method != "lost":
-            self._velocity = inverse(self._last) @ T_world_cam
-        self._last = T_world_cam
+            dt = (frame.stamp_ns - self._last_stamp_ns) / 1e9
+            if dt > 0:
+                self._velocity = se3_log(inverse(self._last) @ T_world_cam) / dt
+        self._last, self._last_stamp_ns = T_world_cam, frame.stamp_ns
         tracked = len(self._track.ids) if tracked is None else tracked
         latency = time.perf_counter() - start
         return OdometryResult(frame.index, frame.stamp_ns, T_world_cam.copy(), float(quality), method, is_keyframe,
