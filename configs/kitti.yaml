@@ -31,11 +31,6 @@ submap:
 # drone defaults at a third of the frame rate). A 15 px KLT window follows the road's perspective
 # change better than 21 px: on the urban flight's 1000 frames 311 keyframes instead of 381, drift
 # 0.96 % instead of 1.13 %, ATE 0.95 m instead of 1.92 m (11 px: 297 keyframes, 1.27 %, 1.61 m).
-# ALIKED on the image at 0.625 scale: a keyframe's network costs about half, which keeps the urban
-# flight over 10 frames/s on 2 cores (1000 frames, one session: scale 1.0 / 0.75 / 0.625 -> 9.8 /
-# 10.6 / 11.9 frames/s, drift 0.96 / 1.12 / 1.20 %, ATE 0.95 / 0.69 / 1.13 m).
-features:
-  detect_scale: 0.625
 odometry:
   min_tracked: 40
   min_tracked_ratio: 0.1

@@ -98,9 +98,10 @@ class FeatureConfig(_Section):
     """ALIKED keypoints + LightGlue matching (ONNX models exported at set-up into models/)."""
 
     max_keypoints: int = Field(default=512, gt=0, description="paper: 512; names the model aliked-n16-k<N>.onnx")
-    detect_scale: float = Field(default=1.0, ge=0.25, le=1.0,
+    detect_scale: float = Field(default=0.625, ge=0.25, le=1.0,
                                 description="ALIKED runs on the image resized by this factor (keypoints are given "
-                                "in full-resolution pixels); 0.75 costs about half of 1.0")
+                                "in full-resolution pixels); 0.625 costs about half of 1.0 (the paper's) at the "
+                                "same odometry accuracy on both simulated flights")
     min_score: float = Field(default=0.0, ge=0, lt=1,
                              description="keypoints scoring at most this are dropped (0: keep all K strongest maxima)")
     lightglue_layers: int = Field(default=3, ge=1, le=9,

@@ -25,7 +25,7 @@ def test_onnx_components_rebuild_kornias_dense_map():
     from models.export_features import load_weights
 
     image = data.astronaut()[::2, ::2][:224, :256]  # 256 x 224 RGB
-    f = AlikedExtractor(FeatureConfig()).extract(image, with_descriptor_map=True)
+    f = AlikedExtractor(FeatureConfig(detect_scale=1.0)).extract(image, with_descriptor_map=True)
     net = kornia.feature.ALIKED("aliked-n16")
     net.load_state_dict(load_weights("aliked-n16.pth"))
     net.eval()

@@ -13,7 +13,7 @@ from models.export_features import sha256
 
 @pytest.fixture(scope="module")
 def extractor():
-    return AlikedExtractor(FeatureConfig())
+    return AlikedExtractor(FeatureConfig(detect_scale=1.0))  # the network at full resolution
 
 
 @pytest.fixture(scope="module")

@@ -31,7 +31,7 @@ def _relative_error(T_a, T_b):
     return float(np.linalg.norm(d[:3, 3])), rotation_angle_deg(d[:3, :3])
 
 
-@pytest.mark.parametrize("klt_window, detect_scale", [(21, 1.0), (15, 0.625)])  # defaults, configs/kitti.yaml's
+@pytest.mark.parametrize("klt_window, detect_scale", [(21, 1.0), (15, 0.625)])  # full scale; kitti.yaml + default
 def test_poses_follow_ground_truth_with_keyframes_along_the_way(indoor_frames, klt_window, detect_scale):
     _, frames = indoor_frames
     cfg = _indoor(40, f"odometry.klt_window_px={klt_window}", f"features.detect_scale={detect_scale}")
@@ -73,8 +73,9 @@ def test_a_blank_frame_is_a_loss_that_reinitialises_and_counts(indoor_frames):
 
 def test_dropped_frames_widen_the_guess_and_the_allowed_step_by_their_time(indoor_frames):
     _, frames = indoor_frames
-    # 0.1 m per frame interval: the six intervals from frame 9 to 16 move more than that
-    cfg = _indoor(40, "odometry.max_step_m=0.1")
+    # 0.1 m per frame interval: the six intervals from frame 9 to 16 move more than that (keyframes built in
+    # line: what frame 16 is posed by does not depend on thread timing)
+    cfg = _indoor(40, "odometry.max_step_m=0.1", "odometry.async_keyframes=false")
     moved = np.linalg.norm(frames[16].T_world_cam[:3, 3] - frames[9].T_world_cam[:3, 3])
     assert 0.1 < moved < 0.6
     odo = StereoOdometry(cfg, initial_pose=frames[0].T_world_cam)

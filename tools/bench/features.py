@@ -24,22 +24,22 @@ def main() -> None:
     from export_features import AlikedTopK, LightGlueFixed
 
     torch.set_num_threads(2)
-    fcfg = FeatureConfig()
+    fcfg = FeatureConfig(detect_scale=1.0)
     cfg = load_config(REPO / "configs" / "sim_indoor.yaml", ["sim.trajectory.start_s=12.0", "sim.trajectory.num_frames=10"])
     sim = StereoSimulator(cfg)
     a_img, b_img = sim.frame(0).left, sim.frame(6).left
     extractor, matcher = AlikedExtractor(fcfg), LightGlueMatcher(fcfg)
     a, b = extractor.extract(a_img), extractor.extract(b_img)
     rows = [
-        (f"ALIKED-n16 top-{fcfg.max_keypoints}, onnxruntime", median_p90_ms(lambda: extractor.extract(b_img), 10)),
+        (f"ALIKED-n16 top-{fcfg.max_keypoints}, onnxruntime, full resolution", median_p90_ms(lambda: extractor.extract(b_img), 10)),
         (f"LightGlue {fcfg.lightglue_layers} layers, {len(a)}x{len(b)}, onnxruntime",
          median_p90_ms(lambda: matcher.match(a, b), 10)),
         ("keypoints + matching per keyframe (sum of medians)", None),
     ]
     rows[2] = (rows[2][0], (rows[0][1][0] + rows[1][1][0], rows[0][1][1] + rows[1][1][1]))
-    scaled = AlikedExtractor(FeatureConfig(detect_scale=0.625))  # configs/kitti.yaml's
+    scaled = AlikedExtractor(FeatureConfig())  # the default features.detect_scale
     small = median_p90_ms(lambda: scaled.extract(b_img), 10)
-    rows += [("ALIKED-n16 at features.detect_scale 0.625 (400x300)", small),
+    rows += [(f"ALIKED-n16 at features.detect_scale {scaled.cfg.detect_scale} (default)", small),
              ("the same + matching per keyframe (sum of medians)", (small[0] + rows[1][1][0], small[1] + rows[1][1][1]))]
     image = torch.from_numpy(np.repeat(b_img[None], 3, 0) / 255.0).float()[None]
     from kornia.feature import ALIKED

@@ -106,6 +106,33 @@ def _run(cfg, estimator, tmp: Path, name: str, flight: Path):
     return final, log, odometry, sent, cpu, wall
 
 
+def _stages(log: Path, odometry: list[dict], sent: dict) -> np.ndarray:
+    """Per frame with a pose (ms): Zenoh, queue wait, estimator, decode + publish + MAVLink, total."""
+    records = {r["stamp_ns"] // 1000: r for r in read_flight_log(log)["/slam/odometry"]}
+    rows = []
+    for m in odometry:
+        r = records.get(m["time_usec"])
+        if r is None or m["time_usec"] not in sent:
+            continue
+        pub = sent[m["time_usec"]]
+        rows.append(((r["received_ns"] - pub) / 1e6, r["queue_ms"], r["compute_ms"],
+                     (m["received_ns"] - r["received_ns"]) / 1e6 - r["queue_ms"] - r["compute_ms"],
+                     (m["received_ns"] - pub) / 1e6))
+    return np.array(rows)
+
+
+def _print_stages(rows: np.ndarray) -> None:
+    total, queue, compute = rows[:, 4], rows[:, 1], rows[:, 2]
+    print("| stage | p50 ms | p99 ms |")
+    print("|---|---|---|")
+    print(f"| Zenoh: published -> received by the onboard process | {_percentiles(rows[:, 0])} |")
+    print(f"| input queue wait | {_percentiles(queue)} |")
+    print(f"| estimator | {_percentiles(compute)} |")
+    print(f"| decode + publish + MAVLink/UDP to the receiver | {_percentiles(rows[:, 3])} |")
+    print(f"| total: published -> ODOMETRY received | {_percentiles(total)} |")
+    print(f"| transport added (total - estimator - queue wait) | {_percentiles(total - compute - queue)} |")
+
+
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--frames", type=int, default=400)
@@ -126,37 +153,20 @@ def _bench(tmp: Path, frames: int, overrides: list[str]) -> None:
           f"{np.percentile(late, 99):.2f} / max {late.max():.1f} ms; {100 * np.mean(late > 5):.2f} % late by > 5 ms\n")
 
     final, log, odometry, sent, _, _ = _run(cfg, StereoOdometry(cfg), tmp, "e2e", flight)
-    records = {r["stamp_ns"] // 1000: r for r in read_flight_log(log)["/slam/odometry"]}
-    rows = []
-    for m in odometry:
-        r = records.get(m["time_usec"])
-        if r is None or m["time_usec"] not in sent:
-            continue
-        pub = sent[m["time_usec"]]
-        rows.append(((r["received_ns"] - pub) / 1e6, r["queue_ms"], r["compute_ms"],
-                     (m["received_ns"] - r["received_ns"]) / 1e6 - r["queue_ms"] - r["compute_ms"],
-                     (m["received_ns"] - pub) / 1e6))
-    rows = np.array(rows)
-    total, compute = rows[:, 4], rows[:, 2]
+    rows = _stages(log, odometry, sent)
     print(f"end to end, {len(rows)} of {frames} frames with a pose (dropped {final['frames']['dropped_queue']}), "
           f"20 Hz 640x480 gray, real odometry\n")
-    print("| stage | p50 ms | p99 ms |")
-    print("|---|---|---|")
-    print(f"| Zenoh: published -> received by the onboard process | {_percentiles(rows[:, 0])} |")
-    print(f"| input queue wait | {_percentiles(rows[:, 1])} |")
-    print(f"| estimator (stereo odometry) | {_percentiles(compute)} |")
-    print(f"| decode + publish + MAVLink/UDP to the receiver | {_percentiles(rows[:, 3])} |")
-    print(f"| total: published -> ODOMETRY received | {_percentiles(total)} |")
-    print(f"| transport added (total - estimator - queue wait) | {_percentiles(total - compute - rows[:, 1])} |")
+    _print_stages(rows)
 
     cfg10 = load_config(REPO / "configs" / "sim_indoor.yaml", [*over, "rig.rate_hz=10", "sim.trajectory.num_frames=300"])
     flight10 = tmp / "flight10.mcap"
     record_simulation(cfg10, flight10, with_depth=False)
-    final, _, odometry, sent, cpu, wall = _run(cfg10, PassThrough(), tmp, "transport", flight10)
-    alone = np.array([(m["received_ns"] - sent[m["time_usec"]]) / 1e6 for m in odometry if m["time_usec"] in sent])
+    final, log, odometry, sent, cpu, wall = _run(cfg10, PassThrough(), tmp, "transport", flight10)
+    rows = _stages(log, odometry, sent)
+    alone = rows[:, 4]
     print(f"\ntransport alone (pass-through estimator, 10 Hz 640x480 gray): {final['frames']['processed']} frames, "
-          f"{len(odometry)} ODOMETRY received, published -> ODOMETRY received p50 | p99 = {_percentiles(alone)} ms, "
-          f"{100 * np.mean(alone > 5):.1f} % of frames over 5 ms")
+          f"{len(odometry)} ODOMETRY received, {100 * np.mean(alone > 5):.1f} % of frames over 5 ms\n")
+    _print_stages(rows)
     print(f"CPU of the onboard side: {100 * cpu / wall:.1f} % of one core ({cpu:.2f} s over {wall:.1f} s)")
 
 
