@@ -181,3 +181,22 @@ def test_the_publisher_can_leave_and_come_back_and_an_absent_autopilot_is_surviv
     assert final["frames"]["processed"] == 10
     assert final["mavlink"]["sent"] + final["mavlink"]["errors"] == 10
     assert (tmp_path / "onboard.mcap").is_file() and not (tmp_path / "onboard.mcap.partial").exists()
+
+
+def test_start_up_objects_are_kept_out_of_the_garbage_collectors_scans_while_running():
+    import gc
+
+    class NoFrames:  # no frame is sent: the estimator is never asked
+        def process(self, frame):
+            raise AssertionError("no frame was sent")
+
+        def close(self):
+            pass
+
+    cfg = _cfg(ZENOH_PORT + 5, MAVLINK_PORT + 5)
+    process = OnboardProcess(cfg, NoFrames()).start()
+    try:
+        assert gc.get_freeze_count() > 10_000  # modules, config, sessions: not scanned by a full collection
+    finally:
+        process.stop()
+    assert gc.get_freeze_count() == 0

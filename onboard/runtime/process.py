@@ -19,6 +19,7 @@ the connections. Nothing a peer sends or fails to send stops the process.
 from __future__ import annotations
 
 import collections
+import gc
 import queue
 import sys
 import threading
@@ -124,6 +125,11 @@ class OnboardProcess:
         # A thread that wants the GIL waits up to this long for it: Python's default (5 ms) shows up in the
         # receive and publish latency whenever the estimator thread is busy in Python code.
         sys.setswitchinterval(self.cfg.runtime.gil_switch_interval_ms / 1e3)
+        # Everything loaded so far (modules, models, config: ~10^5 objects) lives as long as the process: moved
+        # out of the garbage collector's reach, so that a full collection, which holds the GIL, does not scan
+        # it again (~30 ms each time otherwise) while a frame or a pose waits.
+        gc.collect()
+        gc.freeze()
         self._subscriber = self.session.declare_subscriber(self.keys["stereo"], self._on_frame)
         for target, name in ((self._estimate_loop, "estimator"), (self._record_loop, "recorder"),
                              (self._status_loop, "status")):
@@ -151,6 +157,7 @@ class OnboardProcess:
         self._status_pub.undeclare()
         if self._own_session:
             self.session.close()
+        gc.unfreeze()
         return final
 
     # -- receiving ----------------------------------------------------------------------------
