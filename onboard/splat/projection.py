@@ -92,17 +92,20 @@ def project(gaussians: GaussianMap, fx: float, fy: float, cx: float, cy: float, 
     lim_y = 1.3 * 0.5 * height / fy
     tx = (p[:, 0] / z_safe).clamp(-lim_x - cx / fx + 0.5 * width / fx, lim_x + 0.5 * width / fx - cx / fx) * z_safe
     ty = (p[:, 1] / z_safe).clamp(-lim_y - cy / fy + 0.5 * height / fy, lim_y + 0.5 * height / fy - cy / fy) * z_safe
-    zeros = torch.zeros_like(z)
-    J = torch.stack([fx / z_safe, zeros, -fx * tx / z_safe**2,
-                     zeros, fy / z_safe, -fy * ty / z_safe**2], dim=1).view(-1, 2, 3)
+    # W = J R_cw, the Jacobian of the pinhole (rows fx/z (1, 0, -tx/z), fy/z (0, 1, -ty/z)) times the rotation,
+    # written out row by row: J is mostly zeros and (N, 2, 3) batched products are slow on CPU
+    inv_z = 1.0 / z_safe
+    w0 = (fx * inv_z)[:, None] * (R_cw[0] - (tx * inv_z)[:, None] * R_cw[2])  # (N, 3)
+    w1 = (fy * inv_z)[:, None] * (R_cw[1] - (ty * inv_z)[:, None] * R_cw[2])
+    # cov2d = W (R S)(R S)^T W^T = (W R S)(W R S)^T: rows of W R S are (w R) * s
     R = quat_to_rotmat(gaussians.rotations)
-    M = R * gaussians.scales[:, None, :]  # R S
-    cov_w = M @ M.transpose(1, 2)
-    W = J @ R_cw  # (N, 2, 3)
-    cov2d = W @ cov_w @ W.transpose(1, 2)
-    a = cov2d[:, 0, 0] + DILATION_PX2
-    b = cov2d[:, 0, 1]
-    c = cov2d[:, 1, 1] + DILATION_PX2
+    scales = gaussians.scales
+    m0 = torch.einsum("ni,nij->nj", w0, R) * scales
+    m1 = torch.einsum("ni,nij->nj", w1, R) * scales
+    cov00, cov01, cov11 = (m0 * m0).sum(1), (m0 * m1).sum(1), (m1 * m1).sum(1)
+    a = cov00 + DILATION_PX2
+    b = cov01
+    c = cov11 + DILATION_PX2
     det = a * c - b * b
     ok = in_front & (det > 0)
     det_safe = torch.where(ok, det, torch.ones_like(det))
