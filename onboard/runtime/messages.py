@@ -88,16 +88,17 @@ def decode_frame(data: bytes) -> FrameMessage:
         raise MessageError(f"stereo frame: bad header (encoding {enc}, {w}x{h}x{c})")
     if len(data) != _FRAME.size + nl + nr:
         raise MessageError(f"stereo frame: {len(data)} bytes, header says {_FRAME.size + nl + nr}")
-    left = data[_FRAME.size:_FRAME.size + nl]
-    right = data[_FRAME.size + nl:]
     shape = (h, w) if c == 1 else (h, w, c)
     if enc == 0:
         if nl != h * w * c or nr != h * w * c:
             raise MessageError(f"stereo frame: raw images of {nl}/{nr} bytes for {w}x{h}x{c}")
-        imgs = [np.frombuffer(b, np.uint8).reshape(shape) for b in (left, right)]
+        # read in place (no copy of the payload's bytes): the images are read-only views of ``data``
+        imgs = [np.frombuffer(data, np.uint8, count=n, offset=o).reshape(shape)
+                for o, n in ((_FRAME.size, nl), (_FRAME.size + nl, nr))]
     else:
         try:
-            imgs = [decode_image(b, c, f"stereo frame {stamp}") for b in (left, right)]
+            imgs = [decode_image(b, c, f"stereo frame {stamp}")
+                    for b in (data[_FRAME.size:_FRAME.size + nl], data[_FRAME.size + nl:])]
         except DatasetError as e:
             raise MessageError(str(e)) from None
         if any(i.shape != shape for i in imgs):
