@@ -137,6 +137,9 @@ class OdometryConfig(_Section):
     max_point_depth_m: float = Field(default=30.0, gt=0, description="keyframe points farther away are not used")
     klt_window_px: int = Field(default=21, ge=5, le=63, description="KLT window side (pixels); smaller windows "
                                "follow a road's perspective change better, larger ones survive blur")
+    wait_tracked: Optional[int] = Field(default=None, ge=0, description="with async_keyframes: a frame with fewer "
+                                        "tracked points waits for the keyframe being built (a wait drops the frames "
+                                        "behind it; fewer points, a less accurate pose); default: min_tracked")
     async_keyframes: bool = Field(default=True, description="build keyframes (ALIKED, depth, LightGlue) in a "
                                   "background thread while frames keep tracking the previous one")
 

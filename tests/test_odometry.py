@@ -98,6 +98,42 @@ def test_dropped_frames_widen_the_guess_and_the_allowed_step_by_their_time(indoo
     odo.close()
 
 
+class _SlowExtractor:
+    """ALIKED that takes 0.6 s more: a keyframe being built in the background stays unfinished for a while."""
+
+    def __init__(self, cfg):
+        from onboard.frontend.features import AlikedExtractor
+
+        self.inner = AlikedExtractor(cfg.features)
+
+    def extract(self, image, **kw):
+        import time
+
+        time.sleep(0.6)
+        return self.inner.extract(image, **kw)
+
+
+@pytest.mark.parametrize("wait_tracked, waits", [(0, False), (100_000, True)])
+def test_frames_wait_for_a_background_keyframe_only_under_wait_tracked(indoor_frames, wait_tracked, waits):
+    _, frames = indoor_frames
+    cfg = _indoor(40, "odometry.max_rotation_deg=0.5", f"odometry.wait_tracked={wait_tracked}")
+    odo = StereoOdometry(cfg, extractor=_SlowExtractor(cfg), initial_pose=frames[0].T_world_cam)
+    odo.process(frames[0])
+    # the flight turns: a keyframe is due within a few frames; its frame goes out at its KLT pose, flagged as a
+    # keyframe, while the keyframe is built in the background
+    started = None
+    for i, f in enumerate(frames[1:12], 1):
+        r = odo.process(f)
+        if r.method == "klt" and r.is_keyframe:
+            started = i
+            break
+    assert started is not None, "no background keyframe was started"
+    r = odo.process(frames[started + 1])
+    odo.close()
+    assert (r.latency_s > 0.3) == waits
+    assert r.quality > 0
+
+
 def test_run_writes_tum_kitti_and_a_report(tmp_path, indoor_frames):
     cfg, frames = indoor_frames
     summary = run_odometry(frames[:15], cfg, tmp_path, name="indoor-15")

@@ -11,7 +11,8 @@
   the camera moved ``max_translation_m`` / ``max_rotation_deg`` from the keyframe. With
   ``async_keyframes`` (default) the frame's KLT pose goes out at once and the keyframe is built in
   a background thread (posed by LightGlue + PnP when that is strong and agrees); later frames keep
-  tracking the old keyframe until it is ready. When the KLT pose itself is weak (fewer than
+  tracking the old keyframe until it is ready, and wait for it when fewer than ``wait_tracked``
+  (default ``min_tracked``) points are left. When the KLT pose itself is weak (fewer than
   ``prior_pose.min_inliers`` inliers) the keyframe is made at once: LightGlue + PnP, else the KLT
   pose if there is one, else GICP of the two depth clouds (last: along a street GICP slides, PnP
   on a few points does not).
@@ -182,7 +183,8 @@ class StereoOdometry:
                     self._count_reason(reason)
                     self._background = self._executor.submit(self._background_keyframe, frame, gray, kf, klt_pose)
                     return self._result(frame, klt_pose, klt.quality, "klt", True, klt.inliers, start, tracked)
-                if tracked < self.cfg.odometry.min_tracked:
+                o = self.cfg.odometry
+                if tracked < (o.min_tracked if o.wait_tracked is None else o.wait_tracked):
                     self._adopt_background_keyframe(wait=True)  # frames outran the worker: let it finish first
                 return self._result(frame, klt_pose, klt.quality, "klt", False, klt.inliers, start, tracked)
         else:
