@@ -153,3 +153,12 @@ def test_a_perturbed_pose_is_recovered_from_renders_of_a_fixed_map():
     err_t = float(final[:3, 3].norm())
     err_r = math.degrees(math.acos(max(-1.0, min(1.0, (float(torch.trace(final[:3, :3])) - 1) / 2))))
     assert err_t < 0.005 and err_r < 0.1, (err_t, err_r)
+
+
+def test_depth_order_is_nearest_first_with_ties_in_index_order():
+    from onboard.splat.render import depth_order
+
+    depths = np.random.default_rng(0).uniform(1, 10, 1000).astype(np.float32)
+    np.testing.assert_array_equal(depth_order(depths), np.argsort(depths, kind="stable"))
+    tied = np.array([3.0, 1.0, 3.0, 2.0, 1.0, 3.0], np.float32)  # clones of a Gaussian share its depth
+    assert depth_order(tied).tolist() == [1, 4, 3, 0, 2, 5]

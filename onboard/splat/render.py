@@ -39,6 +39,16 @@ class RenderOutput:
     visible: torch.Tensor
 
 
+def depth_order(depths: np.ndarray) -> np.ndarray:
+    """(N,) -> (N,) int64 indices, nearest first; equal depths in index order (as a stable sort, the reference's
+    rule). numpy's default sort is ~6x faster than its stable one at 200k: used when no two depths are equal."""
+    order = np.argsort(depths)
+    ranked = depths[order]
+    if np.any(ranked[1:] == ranked[:-1]):
+        order = np.argsort(depths, kind="stable")
+    return order.astype(np.int64)
+
+
 class _RasterizeCPU(torch.autograd.Function):
     """The numba kernel as an autograd function over screen-space Gaussians."""
 
@@ -46,7 +56,7 @@ class _RasterizeCPU(torch.autograd.Function):
     def forward(ctx, means2d, conics, colors, opacities, depths, radii, background, width, height):
         arrays = [t.detach().contiguous().numpy() for t in (means2d, conics, colors, opacities, depths)]
         radii_np = radii.numpy()
-        order = np.argsort(arrays[4], kind="stable").astype(np.int64)
+        order = depth_order(arrays[4])
         offsets, pairs = cpu_kernel.bin_gaussians(arrays[0], arrays[1], arrays[3], radii_np, order, width, height)
         bg = background.detach().numpy().astype(arrays[0].dtype)
         color, depth, final_t, last = cpu_kernel.rasterize_forward(*arrays, offsets, pairs, width, height, bg)
