@@ -26,6 +26,20 @@ def indoor_frames():
     return cfg, list(StereoSimulator(cfg))
 
 
+def _blank(frame):
+    """``frame`` with both images black (nothing to track)."""
+    return type(frame)(frame.index, frame.stamp_ns, np.zeros_like(frame.left), np.zeros_like(frame.right),
+                       frame.calibration)
+
+
+def _after(cfg, frames, n):
+    """An odometry that has processed the first ``n`` frames."""
+    odo = StereoOdometry(cfg, initial_pose=frames[0].T_world_cam)
+    for f in frames[:n]:
+        odo.process(f)
+    return odo
+
+
 def _relative_error(T_a, T_b):
     d = inverse(T_a) @ T_b
     return float(np.linalg.norm(d[:3, 3])), rotation_angle_deg(d[:3, :3])
@@ -55,13 +69,8 @@ def test_poses_follow_ground_truth_with_keyframes_along_the_way(indoor_frames, k
 
 def test_a_blank_frame_is_a_loss_that_reinitialises_and_counts(indoor_frames):
     cfg, frames = indoor_frames
-    odo = StereoOdometry(cfg, initial_pose=frames[0].T_world_cam)
-    for f in frames[:10]:
-        odo.process(f)
-    blank = frames[10]
-    blank = type(blank)(blank.index, blank.stamp_ns, np.zeros_like(blank.left), np.zeros_like(blank.right),
-                        blank.calibration)
-    lost = odo.process(blank)
+    odo = _after(cfg, frames, 10)
+    lost = odo.process(_blank(frames[10]))
     assert lost.method == "lost" and lost.quality == -1 and lost.reset_counter == 1
     # the constant-velocity guess keeps the pose near the truth across the lost frame
     assert _relative_error(frames[10].T_world_cam, lost.T_world_cam)[0] < 0.05
@@ -78,21 +87,14 @@ def test_dropped_frames_widen_the_guess_and_the_allowed_step_by_their_time(indoo
     cfg = _indoor(40, "odometry.max_step_m=0.1", "odometry.async_keyframes=false")
     moved = np.linalg.norm(frames[16].T_world_cam[:3, 3] - frames[9].T_world_cam[:3, 3])
     assert 0.1 < moved < 0.6
-    odo = StereoOdometry(cfg, initial_pose=frames[0].T_world_cam)
-    for f in frames[:10]:
-        odo.process(f)
+    odo = _after(cfg, frames, 10)
     # frames 10-15 never arrive: frame 16 is a step of six intervals, tracked, not a jump
     r = odo.process(frames[16])
     assert r.method != "lost" and _relative_error(frames[16].T_world_cam, r.T_world_cam)[0] < 0.03
     odo.close()
     # a blank frame after the gap is lost: its pose is the guess, carried over the six intervals
-    odo = StereoOdometry(cfg, initial_pose=frames[0].T_world_cam)
-    for f in frames[:10]:
-        odo.process(f)
-    skipped = frames[16]
-    blank = type(skipped)(skipped.index, skipped.stamp_ns, np.zeros_like(skipped.left), np.zeros_like(skipped.right),
-                          skipped.calibration)
-    lost = odo.process(blank)
+    odo = _after(cfg, frames, 10)
+    lost = odo.process(_blank(frames[16]))
     assert lost.method == "lost"
     assert _relative_error(frames[16].T_world_cam, lost.T_world_cam)[0] < 0.25 * moved
     odo.close()

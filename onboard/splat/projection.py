@@ -102,10 +102,9 @@ def project(gaussians: GaussianMap, fx: float, fy: float, cx: float, cy: float, 
     scales = gaussians.scales
     m0 = torch.einsum("ni,nij->nj", w0, R) * scales
     m1 = torch.einsum("ni,nij->nj", w1, R) * scales
-    cov00, cov01, cov11 = (m0 * m0).sum(1), (m0 * m1).sum(1), (m1 * m1).sum(1)
-    a = cov00 + DILATION_PX2
-    b = cov01
-    c = cov11 + DILATION_PX2
+    a = (m0 * m0).sum(1) + DILATION_PX2
+    b = (m0 * m1).sum(1)
+    c = (m1 * m1).sum(1) + DILATION_PX2
     det = a * c - b * b
     ok = in_front & (det > 0)
     det_safe = torch.where(ok, det, torch.ones_like(det))

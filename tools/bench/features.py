@@ -31,7 +31,8 @@ def main() -> None:
     extractor, matcher = AlikedExtractor(fcfg), LightGlueMatcher(fcfg)
     a, b = extractor.extract(a_img), extractor.extract(b_img)
     rows = [
-        (f"ALIKED-n16 top-{fcfg.max_keypoints}, onnxruntime, full resolution", median_p90_ms(lambda: extractor.extract(b_img), 10)),
+        (f"ALIKED-n16 top-{fcfg.max_keypoints}, onnxruntime, full resolution",
+         median_p90_ms(lambda: extractor.extract(b_img), 10)),
         (f"LightGlue {fcfg.lightglue_layers} layers, {len(a)}x{len(b)}, onnxruntime",
          median_p90_ms(lambda: matcher.match(a, b), 10)),
         ("keypoints + matching per keyframe (sum of medians)", None),
@@ -40,7 +41,8 @@ def main() -> None:
     scaled = AlikedExtractor(FeatureConfig())  # the default features.detect_scale
     small = median_p90_ms(lambda: scaled.extract(b_img), 10)
     rows += [(f"ALIKED-n16 at features.detect_scale {scaled.cfg.detect_scale} (default)", small),
-             ("the same + matching per keyframe (sum of medians)", (small[0] + rows[1][1][0], small[1] + rows[1][1][1]))]
+             ("the same + matching per keyframe (sum of medians)",
+              (small[0] + rows[1][1][0], small[1] + rows[1][1][1]))]
     image = torch.from_numpy(np.repeat(b_img[None], 3, 0) / 255.0).float()[None]
     from kornia.feature import ALIKED
 
