@@ -8,7 +8,7 @@ process (so that its CPU use is measured alone).
 1. End to end: the simulated drone flight (640x480 gray, 20 Hz) with the real odometry. Per frame:
    published -> received by the onboard process -> dequeued -> estimate done -> ODOMETRY received;
    p50 / p99 of each stage and of the transport alone (total - estimator - queue wait).
-2. The transport alone: 10 Hz 640x480 frames with a pass-through estimator (identity pose, no
+2. The transport alone: 600 frames at 10 Hz, 640x480 with a pass-through estimator (identity pose, no
    compute): latency, and the CPU time of the onboard side.
 
     python -m tools.bench.runtime [--frames N] [key.sub=value ...]
@@ -106,11 +106,15 @@ def _run(cfg, estimator, tmp: Path, name: str, flight: Path):
     return final, log, odometry, sent, cpu, wall
 
 
+WARMUP_FRAMES = 5  # the first frames after the Zenoh route opens (10-50 ms): reported apart from the percentiles
+
+
 def _stages(log: Path, odometry: list[dict], sent: dict) -> np.ndarray:
-    """Per frame with a pose (ms): Zenoh, queue wait, estimator, decode + publish + MAVLink, total."""
+    """Per frame with a pose, in publishing order (ms): Zenoh, queue wait, estimator, decode + publish + MAVLink,
+    total."""
     records = {r["stamp_ns"] // 1000: r for r in read_flight_log(log)["/slam/odometry"]}
     rows = []
-    for m in odometry:
+    for m in sorted(odometry, key=lambda m: m["time_usec"]):
         r = records.get(m["time_usec"])
         if r is None or m["time_usec"] not in sent:
             continue
@@ -122,6 +126,10 @@ def _stages(log: Path, odometry: list[dict], sent: dict) -> np.ndarray:
 
 
 def _print_stages(rows: np.ndarray) -> None:
+    """The stage table of ``rows`` after the warm-up frames, and the warm-up frames' worst total."""
+    print(f"the first {WARMUP_FRAMES} frames (route warming up): total up to {rows[:WARMUP_FRAMES, 4].max():.1f} ms; "
+          f"the table is over the other {len(rows) - WARMUP_FRAMES}\n")
+    rows = rows[WARMUP_FRAMES:]
     total, queue, compute = rows[:, 4], rows[:, 1], rows[:, 2]
     print("| stage | p50 ms | p99 ms |")
     print("|---|---|---|")
@@ -158,12 +166,12 @@ def _bench(tmp: Path, frames: int, overrides: list[str]) -> None:
           f"20 Hz 640x480 gray, real odometry\n")
     _print_stages(rows)
 
-    cfg10 = load_config(REPO / "configs" / "sim_indoor.yaml", [*over, "rig.rate_hz=10", "sim.trajectory.num_frames=300"])
+    cfg10 = load_config(REPO / "configs" / "sim_indoor.yaml", [*over, "rig.rate_hz=10", "sim.trajectory.num_frames=600"])
     flight10 = tmp / "flight10.mcap"
     record_simulation(cfg10, flight10, with_depth=False)
     final, log, odometry, sent, cpu, wall = _run(cfg10, PassThrough(), tmp, "transport", flight10)
     rows = _stages(log, odometry, sent)
-    alone = rows[:, 4]
+    alone = rows[WARMUP_FRAMES:, 4]
     print(f"\ntransport alone (pass-through estimator, 10 Hz 640x480 gray): {final['frames']['processed']} frames, "
           f"{len(odometry)} ODOMETRY received, {100 * np.mean(alone > 5):.1f} % of frames over 5 ms\n")
     _print_stages(rows)
