@@ -2,7 +2,8 @@
 
 ``rate`` 1.0 keeps the recording's timing, 2.0 plays twice as fast, 0 publishes as fast as Zenoh
 accepts (the publisher blocks under congestion rather than dropping, so a slow subscriber on a
-reliable link paces it).
+reliable link paces it). In real time each frame is read from the log shortly before it is due, away
+from the send of the frame before it.
 """
 from __future__ import annotations
 
@@ -16,6 +17,16 @@ from onboard.config import ZenohConfig
 from onboard.io.sequences import open_sequence
 from onboard.runtime.messages import FrameMessage, encode_frame
 from onboard.runtime.transport import keys, open_session
+
+
+READ_MARGIN_S = 0.003  # read the next frame this much earlier than it is expected to take
+
+
+def _sleep_until(t: float) -> None:
+    """Sleep until ``time.perf_counter()`` reaches ``t`` (no sleep if it has)."""
+    wait = t - time.perf_counter()
+    if wait > 0:
+        time.sleep(wait)
 
 
 def replay(src: str | Path, zcfg: ZenohConfig, rate: float = 1.0, encoding: str = "raw",
@@ -33,7 +44,7 @@ def replay(src: str | Path, zcfg: ZenohConfig, rate: float = 1.0, encoding: str 
     own = session is None
     session = session or open_session(zcfg)
     pub = session.declare_publisher(keys(zcfg.prefix)["stereo"], congestion_control=zenoh.CongestionControl.BLOCK)
-    sent, t_log0 = 0, None
+    sent, t_log0, last_stamp = 0, None, None
     published: list[tuple[int, int]] = []
     try:
         deadline = time.monotonic() + wait_for_subscriber_s
@@ -42,13 +53,28 @@ def replay(src: str | Path, zcfg: ZenohConfig, rate: float = 1.0, encoding: str 
                 raise ValueError(f"no subscriber on {keys(zcfg.prefix)['stereo']} after {wait_for_subscriber_s} s "
                                  f"(connect {zcfg.connect}, listen {zcfg.listen})")
             time.sleep(0.01)
+        frames = iter(seq)
+        read_s, read_at = 0.0, None  # how long reading a frame takes (running mean); when to read the next
         t_wall0 = time.perf_counter()
-        for frame in seq:
+        while True:
+            if read_at is not None:
+                _sleep_until(read_at)
+            t_read = time.perf_counter()
+            frame = next(frames, None)
+            if frame is None:
+                break
+            took = time.perf_counter() - t_read
+            read_s = took if sent == 0 else 0.9 * read_s + 0.1 * took
             if rate > 0:
                 t_log0 = frame.stamp_ns if t_log0 is None else t_log0
-                wait = (frame.stamp_ns - t_log0) / 1e9 / rate - (time.perf_counter() - t_wall0)
-                if wait > 0:
-                    time.sleep(wait)
+                due = t_wall0 + (frame.stamp_ns - t_log0) / 1e9 / rate
+                _sleep_until(due)
+                # Read the next frame just before it is due (the same interval as this one), not right after this
+                # put: reading then (decoding images, parsing the log) competes with sending this frame and shows
+                # in its latency (2-core machine, 10 Hz 640x480: p99 6-7 ms instead of 2 ms at the receiver).
+                interval = 0.0 if last_stamp is None else (frame.stamp_ns - last_stamp) / 1e9 / rate
+                read_at = due + interval - 2 * read_s - READ_MARGIN_S if interval > 0 else None
+                last_stamp = frame.stamp_ns
             payload = encode_frame(FrameMessage(frame.stamp_ns, frame.left, frame.right), encoding)
             published.append((frame.stamp_ns, time.time_ns()))
             pub.put(payload)
