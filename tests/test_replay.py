@@ -60,7 +60,8 @@ def test_replay_command_waits_for_the_subscriber_and_writes_publish_times(indoor
 
 
 class _SlowLog(McapLogReader):
-    """The indoor log, with reading each frame taking 5 ms more and the wall time each read starts recorded."""
+    """The indoor log without its third frame (a gap), reading each frame taking 5 ms more and the wall time each
+    read starts recorded."""
 
     def __init__(self, path):
         super().__init__(path)
@@ -72,6 +73,8 @@ class _SlowLog(McapLogReader):
             self.read_starts.append(time.time_ns())
             time.sleep(0.005)
             frame = next(frames, None)
+            if frame is not None and frame.index == 2:
+                frame = next(frames, None)
             if frame is None:
                 return
             yield frame
@@ -79,7 +82,7 @@ class _SlowLog(McapLogReader):
 
 def test_replay_reads_each_frame_just_before_it_is_due_not_while_the_last_one_is_sent(indoor_log, monkeypatch):
     """In real time the next frame is read shortly before it is due: reading right after a put (decoding images)
-    competes with sending the frame just put. The frames still go out on time."""
+    competes with sending the frame just put. The frames still go out on time, after a gap in the log too."""
     import tools.replay
 
     log = _SlowLog(indoor_log)
@@ -93,11 +96,11 @@ def test_replay_reads_each_frame_just_before_it_is_due_not_while_the_last_one_is
         rx.close()
     walls = np.array([w for _, w in r["published"]], dtype=np.int64)
     stamps = np.array([s for s, _ in r["published"]], dtype=np.int64)
-    assert r["sent"] == 6
-    # On time: each put within 10 ms of the recording's timing (20 Hz) relative to the first.
+    assert r["sent"] == 5
+    # On time: each put within 10 ms of the recording's timing (20 Hz, one 100 ms gap) relative to the first.
     late_ms = ((walls - walls[0]) - (stamps - stamps[0])) / 1e6
     assert np.all(np.abs(late_ms) < 10), late_ms
-    # From the third frame on the pace is known: the next read starts well after the put (50 ms apart,
+    # Once the pace is known (from the second put), the next read starts well after the put (>= 50 ms apart,
     # reading ~5 ms), not right after it.
-    gaps_ms = (np.array(log.read_starts[3:6]) - walls[2:5]) / 1e6
+    gaps_ms = (np.array(log.read_starts[2:5]) - walls[1:4]) / 1e6
     assert np.all(gaps_ms > 20), gaps_ms

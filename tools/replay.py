@@ -44,7 +44,7 @@ def replay(src: str | Path, zcfg: ZenohConfig, rate: float = 1.0, encoding: str 
     own = session is None
     session = session or open_session(zcfg)
     pub = session.declare_publisher(keys(zcfg.prefix)["stereo"], congestion_control=zenoh.CongestionControl.BLOCK)
-    sent, t_log0, last_stamp = 0, None, None
+    sent, t_log0, last_stamp, interval = 0, None, None, float("inf")
     published: list[tuple[int, int]] = []
     try:
         deadline = time.monotonic() + wait_for_subscriber_s
@@ -69,11 +69,13 @@ def replay(src: str | Path, zcfg: ZenohConfig, rate: float = 1.0, encoding: str 
                 t_log0 = frame.stamp_ns if t_log0 is None else t_log0
                 due = t_wall0 + (frame.stamp_ns - t_log0) / 1e9 / rate
                 _sleep_until(due)
-                # Read the next frame just before it is due (the same interval as this one), not right after this
-                # put: reading then (decoding images, parsing the log) competes with sending this frame and shows
-                # in its latency (2-core machine, 10 Hz 640x480: p99 6-7 ms instead of 2 ms at the receiver).
-                interval = 0.0 if last_stamp is None else (frame.stamp_ns - last_stamp) / 1e9 / rate
-                read_at = due + interval - 2 * read_s - READ_MARGIN_S if interval > 0 else None
+                # Read the next frame just before it can be due (the shortest interval so far: after a gap in the
+                # log it is not read late), not right after this put: reading then (decoding images, parsing the
+                # log) competes with sending this frame and shows in its latency (2-core machine, 10 Hz 640x480:
+                # p99 6-7 ms instead of 2 ms at the receiver).
+                if last_stamp is not None and frame.stamp_ns > last_stamp:
+                    interval = min(interval, (frame.stamp_ns - last_stamp) / 1e9 / rate)
+                read_at = due + interval - 2 * read_s - READ_MARGIN_S if interval < float("inf") else None
                 last_stamp = frame.stamp_ns
             payload = encode_frame(FrameMessage(frame.stamp_ns, frame.left, frame.right), encoding)
             published.append((frame.stamp_ns, time.time_ns()))
