@@ -19,7 +19,7 @@ from onboard.runtime.messages import FrameMessage, encode_frame
 from onboard.runtime.transport import keys, open_session
 
 
-READ_MARGIN_S = 0.003  # read the next frame this much earlier than it is expected to take
+READ_MARGIN_S = 0.003  # in real time the next frame is read twice its usual read time plus this before it can be due
 
 
 def _sleep_until(t: float) -> None:
@@ -63,9 +63,9 @@ def replay(src: str | Path, zcfg: ZenohConfig, rate: float = 1.0, encoding: str 
             frame = next(frames, None)
             if frame is None:
                 break
-            took = time.perf_counter() - t_read
-            read_s = took if sent == 0 else 0.9 * read_s + 0.1 * took
             if rate > 0:
+                took = time.perf_counter() - t_read
+                read_s = took if sent == 0 else 0.9 * read_s + 0.1 * took
                 t_log0 = frame.stamp_ns if t_log0 is None else t_log0
                 due = t_wall0 + (frame.stamp_ns - t_log0) / 1e9 / rate
                 _sleep_until(due)

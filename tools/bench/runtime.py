@@ -7,7 +7,8 @@ process (so that its CPU use is measured alone).
 
 1. End to end: the simulated drone flight (640x480 gray, 20 Hz) with the real odometry. Per frame:
    published -> received by the onboard process -> dequeued -> estimate done -> ODOMETRY received;
-   p50 / p99 of each stage and of the transport alone (total - estimator - queue wait).
+   p50 / p99 of each stage and of the transport alone (total - estimator - queue wait), over the
+   frames after the first 5 (the route warming up; their worst total is printed apart).
 2. The transport alone: 600 frames at 10 Hz, 640x480 with a pass-through estimator (identity pose, no
    compute): latency, and the CPU time of the onboard side.
 
@@ -127,6 +128,8 @@ def _stages(log: Path, odometry: list[dict], sent: dict) -> np.ndarray:
 
 def _print_stages(rows: np.ndarray) -> None:
     """The stage table of ``rows`` after the warm-up frames, and the warm-up frames' worst total."""
+    if len(rows) <= WARMUP_FRAMES:
+        raise RuntimeError(f"only {len(rows)} frames got a pose: too few for a latency table")
     print(f"the first {WARMUP_FRAMES} frames (route warming up): total up to {rows[:WARMUP_FRAMES, 4].max():.1f} ms; "
           f"the table is over the other {len(rows) - WARMUP_FRAMES}\n")
     rows = rows[WARMUP_FRAMES:]
