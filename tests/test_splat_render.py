@@ -162,3 +162,44 @@ def test_depth_order_is_nearest_first_with_ties_in_index_order():
     np.testing.assert_array_equal(depth_order(depths), np.argsort(depths, kind="stable"))
     tied = np.array([3.0, 1.0, 3.0, 2.0, 1.0, 3.0], np.float32)  # clones of a Gaussian share its depth
     assert depth_order(tied).tolist() == [1, 4, 3, 0, 2, 5]
+
+
+def _mapping_like_scene(n, width, height, dtype):
+    """n anisotropic Gaussians filling the view at 2-12 m, each pixel covered tens of times (the benchmark's
+    workload at a test's size)."""
+    f = 0.8 * width
+    cam = PinholeIntrinsics(f, f, width / 2 - 0.5, height / 2 - 0.5, width, height)
+    g = torch.Generator().manual_seed(0)
+    r = lambda *shape: torch.rand(*shape, generator=g, dtype=torch.float64)  # noqa: E731
+    z = 2 + 10 * r(n)
+    x, y = (r(n) - 0.5) * width / f * z * 1.1, (r(n) - 0.5) * height / f * z * 1.1
+    scales = (0.004 + 0.006 * r(n, 3)) * z[:, None] * (20_000 / n) ** 0.5 * (width / 320)
+    quats = torch.randn(n, 4, generator=g, dtype=torch.float64)
+    return GaussianMap.create(torch.stack([x, y, z], 1), scales, r(n, 3), 0.2 + 0.7 * r(n), quats=quats,
+                              dtype=dtype), cam
+
+
+def test_float32_kernel_matches_the_float64_reference_on_a_mapping_sized_scene():
+    """3000 Gaussians at 160x120, each pixel reached by tens of them, the float32 kernel with its polynomial
+    exponential against the float64 reference: images and every gradient, pose included. Relative to the largest
+    value, 99.9 % of the elements agree to 5e-5 (images; measured 1e-5) and 1e-3 (gradients; measured 2e-4);
+    the rest are pixels where float32 and float64 fall on two sides of a threshold (alpha 1/255, transmittance
+    1e-4), bounded by 5e-3 (measured 1.5e-3; the pose's gradient 8e-4)."""
+    results = []
+    for dtype, backend in ((torch.float32, "cpu"), (torch.float64, "reference")):
+        gm, cam = _mapping_like_scene(3000, 160, 120, dtype)
+        delta = torch.zeros(6, dtype=dtype, requires_grad=True)
+        out = render(gm, cam, torch.eye(4, dtype=dtype), pose_delta=delta, background=(0.2, 0.3, 0.4), backend=backend)
+        images = (out.color, out.depth, out.silhouette)
+        g = torch.Generator().manual_seed(1)
+        weights = [torch.rand(o.shape, generator=g, dtype=torch.float64).to(dtype) for o in images]
+        sum((o * w).sum() for o, w in zip(images, weights)).backward()
+        results.append([o.detach().double() for o in images]
+                       + [p.grad.double() for p in gm.parameters().values()] + [delta.grad.double()])
+    names = ["color", "depth", "silhouette", *gm.parameters().keys(), "pose"]
+    for i, (name, kernel, reference) in enumerate(zip(names, *results)):
+        scale = float(reference.abs().max())
+        error = (kernel - reference).abs().flatten() / scale
+        assert scale > 0 and float(error.max()) <= 5e-3, (name, float(error.max()))
+        if error.numel() >= 1000:  # the pose's 6 numbers: the bound above
+            assert float(error.quantile(0.999)) <= (5e-5 if i < 3 else 1e-3), (name, float(error.quantile(0.999)))

@@ -11,10 +11,12 @@ the ellipse where its alpha reaches 1/255 enters (exact for each opacity and ori
 tighter than the box); lists are in depth order (one global argsort, then a
 counting sort into tiles).
 
-Per tile, the loop runs over its Gaussians front to back and, inside, over the rows of the tile,
-visiting in each row only the columns inside the Gaussian's alpha >= 1/255 ellipse (solved per
-row), so no pixel pays an exponential for a Gaussian that cannot reach it. Same rules as
-``reference.py``.
+Per tile, the loop runs over its Gaussians front to back and, inside, over the rows of the tile that
+the Gaussian's alpha >= 1/255 ellipse reaches (solved per row; a row its span misses is skipped). A row
+is 16 pixel lanes that LLVM vectorizes (two AVX2 vectors): every test is a select, not a branch, the
+pixel state is indexed without negative-index wrap-around (unsigned), the float32 exponential is a
+polynomial (``exp_neg``; a call to expf would keep the loop scalar), and the backward sums each pair's
+gradients per lane, once per pair. Same rules as ``reference.py``: the alpha test decides every pixel.
 """
 
 from __future__ import annotations
@@ -22,12 +24,49 @@ from __future__ import annotations
 import numba
 import numpy as np
 from numba import njit, prange
+from numba.extending import overload
 
 TILE = 16
 ALPHA_MAX = 0.99
 ALPHA_MIN = 1.0 / 255.0
 T_MIN = 1e-4
 PAIR_GRADS = 10  # du, dv, da, db, dc, dr, dg, db, dopacity, ddepth
+
+
+# exp(x) for x <= 0 in the kernels. float64 (gradcheck, the reference comparison) calls np.exp; float32
+# uses a polynomial (Cephes' expf scheme: x = n ln2 + r, |r| <= ln2 / 2, a degree-7 polynomial for e^r, then
+# 2^n by halvings), because a call to expf is what keeps LLVM from vectorizing the 16-pixel rows. Only
+# x >= ln(1/255) ~ -5.54 matters (a smaller exponent gives alpha < 1/255, which is not drawn), so x is
+# clamped at -6 (e^-6 < 1/255 still), n is in [-9, 0] and 2^n is four selects; relative error ~2e-7.
+_F32 = np.float32
+_EXP_FLOOR, _LOG2E, _LN2_HI, _LN2_LO = _F32(-6.0), _F32(1.44269504), _F32(0.693359375), _F32(-2.12194440e-4)
+_P0, _P1, _P2, _P3, _P4, _P5 = (_F32(1.9875691500e-4), _F32(1.3981999507e-3), _F32(8.3334519073e-3),
+                                _F32(4.1665795894e-2), _F32(1.6666665459e-1), _F32(5.0000001201e-1))
+_HALF32, _ONE32 = _F32(0.5), _F32(1.0)
+
+
+def exp_neg(x):
+    """e^x for x <= 0, in the precision of x (jit-only: see the overload)."""
+    return np.exp(x)
+
+
+@overload(exp_neg, inline="always")
+def _exp_neg_overload(x):
+    if x != numba.types.float32:
+        return lambda x: np.exp(x)
+
+    def exp_neg_f32(x):
+        x = max(x, _EXP_FLOOR)
+        n = np.floor(x * _LOG2E + _HALF32)
+        r = x - n * _LN2_HI - n * _LN2_LO
+        e = ((((((_P0 * r + _P1) * r + _P2) * r + _P3) * r + _P4) * r + _P5) * r * r + r + _ONE32)
+        halvings = np.int32(-n)
+        e = e * _HALF32 if halvings & 1 else e
+        e = e * _F32(0.25) if halvings & 2 else e
+        e = e * _F32(0.0625) if halvings & 4 else e
+        return e * _F32(0.00390625) if halvings & 8 else e
+
+    return exp_neg_f32
 
 
 @njit(cache=True)
@@ -152,7 +191,8 @@ def _row_span(u, v, a, b, c, limit, y, x0):
 @njit(parallel=True, cache=True, fastmath=True)
 def rasterize_forward(means2d, conics, colors, opacities, depths, offsets, pairs, width, height, background):
     """-> color (H, W, 3), depth (H, W), final transmittance (H, W), last contributing pair (H, W) int32
-    (-1: none). Each Gaussian visits only the pixels of its alpha >= 1/255 ellipse, row by row."""
+    (-1: none). Each Gaussian visits the rows of its alpha >= 1/255 ellipse; a row is one 16-lane vector
+    (every test a select, no branch), skipped when its span misses the tile."""
     dtype = means2d.dtype
     tiles_x = (width + TILE - 1) // TILE
     n_tiles = offsets.shape[0] - 1
@@ -160,18 +200,25 @@ def rasterize_forward(means2d, conics, colors, opacities, depths, offsets, pairs
     out_depth = np.empty((height, width), dtype)
     out_t = np.empty((height, width), dtype)
     out_last = np.empty((height, width), np.int32)
-    # constants and pixel coordinates in the input's precision: float32 math stays float32 (expf)
+    # constants and pixel coordinates in the input's precision: float32 math stays float32
     half, alpha_max, alpha_min, t_min, one = _constants(means2d)
-    coords = np.arange(max(width, height)).astype(dtype)
+    zero = one - one
+    coords = np.arange(max(width, height) + TILE).astype(dtype)
     for tile in prange(n_tiles):
         x0, y0, x_end, y_end = _tile_bounds(tile, tiles_x, width, height)
         n = TILE * TILE
         T = np.ones(n, dtype)
-        C = np.zeros((n, 3), dtype)
+        C0 = np.zeros(n, dtype)
+        C1 = np.zeros(n, dtype)
+        C2 = np.zeros(n, dtype)
         D = np.zeros(n, dtype)
         last = np.full(n, -1, np.int32)
-        done = np.zeros(n, np.bool_)
+        live = np.zeros(n, np.bool_)  # inside the image and not yet saturated
+        for y in range(y0, y_end):
+            for x in range(x0, x_end):
+                live[(y - y0) * TILE + (x - x0)] = True
         remaining = (x_end - x0) * (y_end - y0)
+        xs = coords[x0:x0 + TILE]
         for k in range(offsets[tile], offsets[tile + 1]):
             if remaining == 0:
                 break
@@ -184,79 +231,87 @@ def rasterize_forward(means2d, conics, colors, opacities, depths, offsets, pairs
             ya, yb = _row_range(v, a, b, c, limit, y0, y_end)
             for y in range(ya, yb):
                 lo, hi = _row_span(u, v, a, b, c, limit, y, x0)
+                if lo > hi:
+                    continue
                 dy = coords[y] - v
-                for x in range(lo, min(hi + 1, x_end)):
-                    p = (y - y0) * TILE + (x - x0)
-                    if done[p]:
-                        continue
-                    dx = coords[x] - u
-                    power = -half * (a * dx * dx + c * dy * dy) - b * dx * dy
-                    if power > 0:
-                        continue
-                    alpha = min(alpha_max, o * np.exp(power))
-                    if alpha < alpha_min:
-                        continue
-                    test_t = T[p] * (one - alpha)
-                    if test_t < t_min:
-                        done[p] = True
-                        remaining -= 1
-                        continue
-                    w = alpha * T[p]
-                    C[p, 0] += w * cr
-                    C[p, 1] += w * cg
-                    C[p, 2] += w * cb
+                cdy = -half * c * dy * dy
+                bdy = b * dy
+                row = (y - y0) * TILE
+                stopped = zero  # a float count: an int64 one would narrow the vectors
+                for i in range(TILE):
+                    p = np.uint64(row + i)  # unsigned: no negative-index wrap, so LLVM vectorizes
+                    dx = xs[i] - u
+                    power = -half * a * dx * dx + cdy - bdy * dx
+                    alpha = min(alpha_max, o * exp_neg(power))
+                    t = T[p]
+                    test_t = t * (one - alpha)
+                    hit = live[p] & (power <= zero) & (alpha >= alpha_min)
+                    stop = hit & (test_t < t_min)
+                    use = hit & (test_t >= t_min)
+                    w = alpha * t if use else zero
+                    C0[p] += w * cr
+                    C1[p] += w * cg
+                    C2[p] += w * cb
                     D[p] += w * z
-                    T[p] = test_t
-                    last[p] = k
+                    T[p] = test_t if use else t
+                    last[p] = k if use else last[p]
+                    live[p] = live[p] & (~stop)
+                    stopped += one if stop else zero
+                remaining -= int(stopped)
         for y in range(y0, y_end):
             for x in range(x0, x_end):
                 p = (y - y0) * TILE + (x - x0)
-                out_color[y, x, 0] = C[p, 0] + T[p] * background[0]
-                out_color[y, x, 1] = C[p, 1] + T[p] * background[1]
-                out_color[y, x, 2] = C[p, 2] + T[p] * background[2]
+                out_color[y, x, 0] = C0[p] + T[p] * background[0]
+                out_color[y, x, 1] = C1[p] + T[p] * background[1]
+                out_color[y, x, 2] = C2[p] + T[p] * background[2]
                 out_depth[y, x] = D[p]
                 out_t[y, x] = T[p]
                 out_last[y, x] = last[p]
     return out_color, out_depth, out_t, out_last
 
 
-@njit(parallel=True, cache=True, fastmath=True)
+# the backward's state of a tile in one buffer, so that LLVM sees one array at constant offsets (separate arrays
+# need run-time overlap checks, too many of them to vectorize): 11 planes of 256 pixels, then the pair's 10
+# gradients per lane of a row (summed once per pair: a horizontal sum per row and gradient costs more than the row)
+_N = TILE * TILE
+_T, _TN, _S0, _S1, _S2, _SD, _G0, _G1, _G2, _GD, _GS = (np.uint64(j * _N) for j in range(11))
+_DU, _DV, _DA, _DB, _DC, _DR, _DG, _DBL, _DO, _DZ = (np.uint64(j * TILE) for j in range(PAIR_GRADS))
+
+
+@njit(parallel=True, cache=True, fastmath=True, error_model="numpy")  # numpy: 1 / x without a branch
 def rasterize_backward(means2d, conics, colors, opacities, depths, offsets, pairs, width, height, background,
                        final_t, last, grad_color, grad_depth, grad_silhouette):
     """Gradient of each (tile, Gaussian) pair -> (P, 10): du, dv, da, db, dc, dcolor (3), dopacity, ddepth.
-    Back to front over the pixels each Gaussian reached in the forward (same ellipse rows)."""
+    Back to front over the rows each Gaussian reached in the forward, 16 lanes a row as in the forward."""
     dtype = means2d.dtype
     tiles_x = (width + TILE - 1) // TILE
     n_tiles = offsets.shape[0] - 1
     out = np.zeros((pairs.shape[0], PAIR_GRADS), dtype)
-    # constants and pixel coordinates in the input's precision: float32 math stays float32 (expf)
     half, alpha_max, alpha_min, t_min, one = _constants(means2d)
-    coords = np.arange(max(width, height)).astype(dtype)
+    zero = one - one
+    coords = np.arange(max(width, height) + TILE).astype(dtype)
     for tile in prange(n_tiles):
         x0, y0, x_end, y_end = _tile_bounds(tile, tiles_x, width, height)
-        n = TILE * TILE
-        T = np.zeros(n, dtype)
-        Tn = np.zeros(n, dtype)
-        Sc = np.zeros((n, 3), dtype)
-        Sd = np.zeros(n, dtype)
-        gc = np.zeros((n, 3), dtype)
-        gd = np.zeros(n, dtype)
-        gs = np.zeros(n, dtype)
-        lastp = np.full(n, -1, np.int64)
+        # planes: transmittance behind the Gaussian being undone, final transmittance, what is behind (color,
+        # depth: accumulated back to front), the output gradients (color, depth, silhouette)
+        B = np.zeros(11 * _N, dtype)
+        acc = np.zeros(PAIR_GRADS * TILE, dtype)
+        lastp = np.full(_N, -1, np.int32)  # -1 outside the image: no pair reaches those lanes
         tile_last = -1
         for y in range(y0, y_end):
             for x in range(x0, x_end):
-                p = (y - y0) * TILE + (x - x0)
-                T[p] = final_t[y, x]
-                Tn[p] = final_t[y, x]
-                Sc[p, 0] = T[p] * background[0]
-                Sc[p, 1] = T[p] * background[1]
-                Sc[p, 2] = T[p] * background[2]
-                gc[p, 0], gc[p, 1], gc[p, 2] = grad_color[y, x, 0], grad_color[y, x, 1], grad_color[y, x, 2]
-                gd[p] = grad_depth[y, x]
-                gs[p] = grad_silhouette[y, x]
+                p = np.uint64((y - y0) * TILE + (x - x0))
+                t = final_t[y, x]
+                B[_T + p] = B[_TN + p] = t
+                B[_S0 + p] = t * background[0]
+                B[_S1 + p] = t * background[1]
+                B[_S2 + p] = t * background[2]
+                B[_G0 + p], B[_G1 + p], B[_G2 + p] = grad_color[y, x, 0], grad_color[y, x, 1], grad_color[y, x, 2]
+                B[_GD + p] = grad_depth[y, x]
+                B[_GS + p] = grad_silhouette[y, x]
                 lastp[p] = last[y, x]
                 tile_last = max(tile_last, last[y, x])
+        xs = coords[x0:x0 + TILE]
         for k in range(tile_last, offsets[tile] - 1, -1):
             g = pairs[k]
             u, v = means2d[g, 0], means2d[g, 1]
@@ -264,51 +319,57 @@ def rasterize_backward(means2d, conics, colors, opacities, depths, offsets, pair
             o = opacities[g]
             limit = 2.0 * np.log(255.0 * o)
             cr, cg, cb, z = colors[g, 0], colors[g, 1], colors[g, 2], depths[g]
-            du = dv = da = db = dc = dr = dgg = dbb = do = dz = one - one  # in the input precision
             ya, yb = _row_range(v, a, b, c, limit, y0, y_end)
             for y in range(ya, yb):
                 lo, hi = _row_span(u, v, a, b, c, limit, y, x0)
+                if lo > hi:
+                    continue
                 dy = coords[y] - v
-                for x in range(lo, min(hi + 1, x_end)):
-                    p = (y - y0) * TILE + (x - x0)
-                    if k > lastp[p]:
-                        continue
-                    dx = coords[x] - u
-                    power = -half * (a * dx * dx + c * dy * dy) - b * dx * dy
-                    if power > 0:
-                        continue
-                    G = np.exp(power)
+                cdy = -half * c * dy * dy
+                bdy = b * dy
+                row = (y - y0) * TILE
+                for i in range(TILE):
+                    p = np.uint64(row + i)  # unsigned: no negative-index wrap, so LLVM vectorizes
+                    lane = np.uint64(i)
+                    dx = xs[i] - u
+                    power = -half * a * dx * dx + cdy - bdy * dx
+                    G = exp_neg(power)
                     raw = o * G
                     alpha = min(alpha_max, raw)
-                    if alpha < alpha_min:
-                        continue
+                    hit = (k <= lastp[p]) & (power <= zero) & (alpha >= alpha_min)
                     inv = one / (one - alpha)
-                    t_before = T[p] * inv  # transmittance before this Gaussian
-                    T[p] = t_before
-                    w = alpha * t_before
-                    g0, g1, g2, gz = gc[p, 0], gc[p, 1], gc[p, 2], gd[p]
-                    dr += g0 * w
-                    dgg += g1 * w
-                    dbb += g2 * w
-                    dz += gz * w
+                    t_before = B[_T + p] * inv  # transmittance before this Gaussian
+                    w = alpha * t_before if hit else zero
+                    B[_T + p] = t_before if hit else B[_T + p]
+                    g0, g1, g2, gd = B[_G0 + p], B[_G1 + p], B[_G2 + p], B[_GD + p]
+                    acc[_DR + lane] += g0 * w
+                    acc[_DG + lane] += g1 * w
+                    acc[_DBL + lane] += g2 * w
+                    acc[_DZ + lane] += gd * w
                     # d(out)/d(alpha) = T c - (what is behind) / (1 - alpha); the silhouette: T_final / (1 - alpha)
-                    dalpha = (t_before * (g0 * cr + g1 * cg + g2 * cb + gz * z)
-                              - (g0 * Sc[p, 0] + g1 * Sc[p, 1] + g2 * Sc[p, 2] + gz * Sd[p] - gs[p] * Tn[p]) * inv)
-                    Sc[p, 0] += w * cr
-                    Sc[p, 1] += w * cg
-                    Sc[p, 2] += w * cb
-                    Sd[p] += w * z
-                    if raw < alpha_max:
-                        do += dalpha * G
-                        dpower = dalpha * raw
-                        # power = -0.5 (a dx^2 + c dy^2) - b dx dy, with dx = px - u
-                        du += dpower * (a * dx + b * dy)
-                        dv += dpower * (b * dx + c * dy)
-                        da += dpower * (-half * dx * dx)
-                        db += dpower * (-dx * dy)
-                        dc += dpower * (-half * dy * dy)
-            out[k, 0], out[k, 1], out[k, 2], out[k, 3], out[k, 4] = du, dv, da, db, dc
-            out[k, 5], out[k, 6], out[k, 7], out[k, 8], out[k, 9] = dr, dgg, dbb, do, dz
+                    dalpha = (t_before * (g0 * cr + g1 * cg + g2 * cb + gd * z)
+                              - (g0 * B[_S0 + p] + g1 * B[_S1 + p] + g2 * B[_S2 + p] + gd * B[_SD + p]
+                                 - B[_GS + p] * B[_TN + p]) * inv)
+                    B[_S0 + p] += w * cr
+                    B[_S1 + p] += w * cg
+                    B[_S2 + p] += w * cb
+                    B[_SD + p] += w * z
+                    dalpha = dalpha if hit & (raw < alpha_max) else zero  # alpha clamped at 0.99: no gradient
+                    acc[_DO + lane] += dalpha * G
+                    dpower = dalpha * raw
+                    # power = -0.5 (a dx^2 + c dy^2) - b dx dy, with dx = px - u
+                    acc[_DU + lane] += dpower * (a * dx + bdy)
+                    acc[_DV + lane] += dpower * (b * dx + c * dy)
+                    acc[_DA + lane] += dpower * (-half * dx * dx)
+                    acc[_DB + lane] += dpower * (-dx * dy)
+                    acc[_DC + lane] += dpower * (-half * dy * dy)
+            for j in range(PAIR_GRADS):  # du, dv, da, db, dc, dr, dg, db, dopacity, ddepth
+                total = zero
+                for i in range(TILE):
+                    q = np.uint64(j * TILE + i)
+                    total += acc[q]
+                    acc[q] = zero
+                out[k, j] = total
     return out
 
 
