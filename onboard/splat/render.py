@@ -1,8 +1,9 @@
 """The one public render entry: Gaussians + camera -> color, depth, silhouette, and what densification needs.
 
-``render(gaussians, camera, T_world_cam)`` (camera: ``onboard.geometry.camera.PinholeIntrinsics``) projects in torch (``projection.py``) and rasterizes with
-the backend: ``cpu`` (the numba tile kernel, ``cpu_kernel.py``, hand-written backward),
-``reference`` (pure torch, the test oracle) or ``cuda`` (gsplat's ``rasterization``, imported only
+``render(gaussians, camera, T_world_cam)`` (camera: ``onboard.geometry.camera.PinholeIntrinsics``) projects and
+rasterizes with the backend: ``cpu`` (numba with hand-written backwards: the projection in
+``cpu_projection.py``, the tile kernel in ``cpu_kernel.py``), ``reference`` (pure torch: ``projection.py``
+and ``reference.py``, the test oracle) or ``cuda`` (gsplat's ``rasterization``, imported only
 when torch sees a CUDA device, never on a CPU machine, where gsplat would try to JIT-build).
 Gradients flow to every Gaussian attribute and to ``pose_delta``, a (6,) = (rho, phi) tangent
 perturbation of the camera: the camera is ``T_world_cam @ exp(pose_delta)``, so that tracking
@@ -19,6 +20,7 @@ import torch
 
 from . import cpu_kernel
 from ..geometry.camera import PinholeIntrinsics
+from .cpu_projection import project_cpu
 from .gaussians import GaussianMap
 from .projection import Projected, project
 from .reference import rasterize_reference
@@ -116,8 +118,9 @@ def render(gaussians: GaussianMap, camera: PinholeIntrinsics, T_world_cam, pose_
         return _rasterize_cuda(gaussians, camera, T, pose_delta, bg.to(gaussians.means.device))
     if backend not in ("cpu", "reference"):
         raise ValueError(f"unknown backend {backend!r}; expected auto, cpu, reference or cuda")
-    proj: Projected = project(gaussians, camera.fx, camera.fy, camera.cx, camera.cy, camera.width, camera.height,
-                              T, pose_delta)
+    project_on = project if backend == "reference" else project_cpu
+    proj: Projected = project_on(gaussians, camera.fx, camera.fy, camera.cx, camera.cy, camera.width, camera.height,
+                                 T, pose_delta)
     means2d = proj.means2d
     if means2d.requires_grad:
         means2d.retain_grad()
