@@ -70,13 +70,10 @@ def _exp_neg_overload(x):
 
 
 @njit(cache=True)
-def _tile_touches(u, v, a, b, c, opacity, x0, y0):
-    """Whether the tile's pixel rectangle [x0, x0+15] x [y0, y0+15] reaches the ellipse where the Gaussian's
-    alpha is at least 1/255: d^T conic d <= 2 ln(255 o), minimised exactly over the rectangle (center inside,
-    else the best point of each edge: a 1-D quadratic, clamped)."""
-    if opacity * 255.0 <= 1.0:
-        return False
-    limit = 2.0 * np.log(255.0 * opacity) + 1e-6
+def _tile_touches(u, v, a, b, c, limit, x0, y0):
+    """Whether the tile's pixel rectangle [x0, x0+15] x [y0, y0+15] reaches the ellipse d^T conic d <= limit
+    (where the Gaussian's alpha is at least 1/255: limit = 2 ln(255 o)), minimised exactly over the rectangle
+    (center inside, else the best point of each edge: a 1-D quadratic, clamped)."""
     lo_x, hi_x = x0 - u, x0 + TILE - 1.0 - u
     lo_y, hi_y = y0 - v, y0 + TILE - 1.0 - v
     if lo_x <= 0.0 <= hi_x and lo_y <= 0.0 <= hi_y:
@@ -100,54 +97,47 @@ def _tile_range(u, v, r, tiles_x, tiles_y):
 @njit(parallel=True, cache=True)
 def bin_gaussians(means2d, conics, opacities, radii, order, width, height):
     """Tile lists: (offsets (T + 1,) int64, gaussian index per pair (P,) int32), tiles row-major, each list
-    in ``order`` (depth order). Parallel over Gaussians (count, then write at prefix-sum offsets), then a
-    stable counting sort of the pairs by tile."""
+    in ``order`` (depth order). Parallel over Gaussians: each gets a slot per tile of its box (prefix sums),
+    fills the tiles its ellipse touches, then a stable counting sort of the pairs by tile."""
     tiles_x = (width + TILE - 1) // TILE
     tiles_y = (height + TILE - 1) // TILE
     n_tiles = tiles_x * tiles_y
     n = order.shape[0]
-    counts = np.zeros(n + 1, np.int64)
+    box = np.zeros(n + 1, np.int64)
     for k in prange(n):
         g = order[k]
-        r = radii[g]
-        if r <= 0:
-            continue
-        u, v = means2d[g, 0], means2d[g, 1]
-        tx0, tx1, ty0, ty1 = _tile_range(u, v, r, tiles_x, tiles_y)
-        m = 0
-        for ty in range(ty0, ty1):
-            for tx in range(tx0, tx1):
-                m += _tile_touches(u, v, conics[g, 0], conics[g, 1], conics[g, 2], opacities[g], tx * TILE,
-                                   ty * TILE)
-        counts[k + 1] = m
-    starts = np.cumsum(counts)
-    pair_tile = np.empty(starts[-1], np.int32)
+        if radii[g] > 0 and opacities[g] * 255.0 > 1.0:
+            tx0, tx1, ty0, ty1 = _tile_range(means2d[g, 0], means2d[g, 1], radii[g], tiles_x, tiles_y)
+            box[k + 1] = max(0, tx1 - tx0) * max(0, ty1 - ty0)
+    starts = np.cumsum(box)
+    pair_tile = np.full(starts[-1], -1, np.int32)  # -1: a tile of the box that the ellipse misses
     pair_gauss = np.empty(starts[-1], np.int32)
     for k in prange(n):
-        g = order[k]
-        r = radii[g]
-        if r <= 0:
+        if box[k + 1] == 0:
             continue
+        g = order[k]
         u, v = means2d[g, 0], means2d[g, 1]
-        tx0, tx1, ty0, ty1 = _tile_range(u, v, r, tiles_x, tiles_y)
+        limit = 2.0 * np.log(255.0 * opacities[g]) + 1e-6
+        tx0, tx1, ty0, ty1 = _tile_range(u, v, radii[g], tiles_x, tiles_y)
         j = starts[k]
         for ty in range(ty0, ty1):
             for tx in range(tx0, tx1):
-                if _tile_touches(u, v, conics[g, 0], conics[g, 1], conics[g, 2], opacities[g], tx * TILE,
-                                 ty * TILE):
+                if _tile_touches(u, v, conics[g, 0], conics[g, 1], conics[g, 2], limit, tx * TILE, ty * TILE):
                     pair_tile[j] = ty * tiles_x + tx
                     pair_gauss[j] = g
                     j += 1
     per_tile = np.zeros(n_tiles + 1, np.int64)
     for i in range(pair_tile.shape[0]):
-        per_tile[pair_tile[i] + 1] += 1
+        if pair_tile[i] >= 0:
+            per_tile[pair_tile[i] + 1] += 1
     offsets = np.cumsum(per_tile)
     fill = offsets[:-1].copy()
-    pairs = np.empty(pair_tile.shape[0], np.int32)
+    pairs = np.empty(offsets[-1], np.int32)
     for i in range(pair_tile.shape[0]):  # stable: pairs stay in depth order within a tile
         t = pair_tile[i]
-        pairs[fill[t]] = pair_gauss[i]
-        fill[t] += 1
+        if t >= 0:
+            pairs[fill[t]] = pair_gauss[i]
+            fill[t] += 1
     return offsets, pairs
 
 
@@ -188,6 +178,13 @@ def _row_span(u, v, a, b, c, limit, y, x0):
     return max(lo, x0), min(hi, x0 + TILE - 1)
 
 
+# a tile's per-pixel state lives in one buffer of planes of 256 pixels, so that LLVM sees one array at constant
+# offsets (separate arrays each need run-time overlap checks against the others, at every row)
+_N = TILE * TILE
+_C0, _C1, _C2, _D, _LIVE = (np.uint64(j * _N) for j in range(1, 6))  # plane 0: the transmittance
+_FORWARD_PLANES = 6
+
+
 @njit(parallel=True, cache=True, fastmath=True)
 def rasterize_forward(means2d, conics, colors, opacities, depths, offsets, pairs, width, height, background):
     """-> color (H, W, 3), depth (H, W), final transmittance (H, W), last contributing pair (H, W) int32
@@ -206,17 +203,13 @@ def rasterize_forward(means2d, conics, colors, opacities, depths, offsets, pairs
     coords = np.arange(max(width, height) + TILE).astype(dtype)
     for tile in prange(n_tiles):
         x0, y0, x_end, y_end = _tile_bounds(tile, tiles_x, width, height)
-        n = TILE * TILE
-        T = np.ones(n, dtype)
-        C0 = np.zeros(n, dtype)
-        C1 = np.zeros(n, dtype)
-        C2 = np.zeros(n, dtype)
-        D = np.zeros(n, dtype)
-        last = np.full(n, -1, np.int32)
-        live = np.zeros(n, np.bool_)  # inside the image and not yet saturated
+        # planes: transmittance, color, depth, live (1: inside the image and not yet saturated)
+        F = np.zeros(_FORWARD_PLANES * _N, dtype)
+        F[:_N] = one
+        last = np.full(_N, -1, np.int32)
         for y in range(y0, y_end):
             for x in range(x0, x_end):
-                live[(y - y0) * TILE + (x - x0)] = True
+                F[_LIVE + np.uint64((y - y0) * TILE + (x - x0))] = one
         remaining = (x_end - x0) * (y_end - y0)
         xs = coords[x0:x0 + TILE]
         for k in range(offsets[tile], offsets[tile + 1]):
@@ -243,38 +236,39 @@ def rasterize_forward(means2d, conics, colors, opacities, depths, offsets, pairs
                     dx = xs[i] - u
                     power = -half * a * dx * dx + cdy - bdy * dx
                     alpha = min(alpha_max, o * exp_neg(power))
-                    t = T[p]
+                    t = F[p]
                     test_t = t * (one - alpha)
-                    hit = live[p] & (power <= zero) & (alpha >= alpha_min)
+                    hit = (F[_LIVE + p] > zero) & (power <= zero) & (alpha >= alpha_min)
                     stop = hit & (test_t < t_min)
                     use = hit & (test_t >= t_min)
                     w = alpha * t if use else zero
-                    C0[p] += w * cr
-                    C1[p] += w * cg
-                    C2[p] += w * cb
-                    D[p] += w * z
-                    T[p] = test_t if use else t
+                    F[_C0 + p] += w * cr
+                    F[_C1 + p] += w * cg
+                    F[_C2 + p] += w * cb
+                    F[_D + p] += w * z
+                    F[p] = test_t if use else t
                     last[p] = k if use else last[p]
-                    live[p] = live[p] & (~stop)
+                    F[_LIVE + p] = zero if stop else F[_LIVE + p]
                     stopped += one if stop else zero
                 remaining -= int(stopped)
         for y in range(y0, y_end):
             for x in range(x0, x_end):
-                p = (y - y0) * TILE + (x - x0)
-                out_color[y, x, 0] = C0[p] + T[p] * background[0]
-                out_color[y, x, 1] = C1[p] + T[p] * background[1]
-                out_color[y, x, 2] = C2[p] + T[p] * background[2]
-                out_depth[y, x] = D[p]
-                out_t[y, x] = T[p]
+                p = np.uint64((y - y0) * TILE + (x - x0))
+                t = F[p]
+                out_color[y, x, 0] = F[_C0 + p] + t * background[0]
+                out_color[y, x, 1] = F[_C1 + p] + t * background[1]
+                out_color[y, x, 2] = F[_C2 + p] + t * background[2]
+                out_depth[y, x] = F[_D + p]
+                out_t[y, x] = t
                 out_last[y, x] = last[p]
     return out_color, out_depth, out_t, out_last
 
 
-# the backward's state of a tile in one buffer, so that LLVM sees one array at constant offsets (separate arrays
-# need run-time overlap checks, too many of them to vectorize): 11 planes of 256 pixels, then the pair's 10
-# gradients per lane of a row (summed once per pair: a horizontal sum per row and gradient costs more than the row)
-_N = TILE * TILE
-_T, _TN, _S0, _S1, _S2, _SD, _G0, _G1, _G2, _GD, _GS = (np.uint64(j * _N) for j in range(11))
+# the backward's planes (see rasterize_forward)
+_T, _BEHIND, _SIL, _G0, _G1, _G2, _GD = (np.uint64(j * _N) for j in range(7))
+_PLANES = 7
+# the pair's 10 gradients per lane of a row, in their own array (summed once per pair: a horizontal sum per row
+# and gradient costs more than the row)
 _DU, _DV, _DA, _DB, _DC, _DR, _DG, _DBL, _DO, _DZ = (np.uint64(j * TILE) for j in range(PAIR_GRADS))
 
 
@@ -292,9 +286,10 @@ def rasterize_backward(means2d, conics, colors, opacities, depths, offsets, pair
     coords = np.arange(max(width, height) + TILE).astype(dtype)
     for tile in prange(n_tiles):
         x0, y0, x_end, y_end = _tile_bounds(tile, tiles_x, width, height)
-        # planes: transmittance behind the Gaussian being undone, final transmittance, what is behind (color,
-        # depth: accumulated back to front), the output gradients (color, depth, silhouette)
-        B = np.zeros(11 * _N, dtype)
+        # planes: the transmittance behind the Gaussian being undone; what is behind it (color and depth accumulated
+        # back to front, background included) dotted with the output gradient; the silhouette's gradient times
+        # the final transmittance; the color and depth gradients
+        B = np.zeros(_PLANES * _N, dtype)
         acc = np.zeros(PAIR_GRADS * TILE, dtype)
         lastp = np.full(_N, -1, np.int32)  # -1 outside the image: no pair reaches those lanes
         tile_last = -1
@@ -302,13 +297,12 @@ def rasterize_backward(means2d, conics, colors, opacities, depths, offsets, pair
             for x in range(x0, x_end):
                 p = np.uint64((y - y0) * TILE + (x - x0))
                 t = final_t[y, x]
-                B[_T + p] = B[_TN + p] = t
-                B[_S0 + p] = t * background[0]
-                B[_S1 + p] = t * background[1]
-                B[_S2 + p] = t * background[2]
-                B[_G0 + p], B[_G1 + p], B[_G2 + p] = grad_color[y, x, 0], grad_color[y, x, 1], grad_color[y, x, 2]
+                g0, g1, g2 = grad_color[y, x, 0], grad_color[y, x, 1], grad_color[y, x, 2]
+                B[_T + p] = t
+                B[_BEHIND + p] = t * (g0 * background[0] + g1 * background[1] + g2 * background[2])
+                B[_SIL + p] = grad_silhouette[y, x] * t
+                B[_G0 + p], B[_G1 + p], B[_G2 + p] = g0, g1, g2
                 B[_GD + p] = grad_depth[y, x]
-                B[_GS + p] = grad_silhouette[y, x]
                 lastp[p] = last[y, x]
                 tile_last = max(tile_last, last[y, x])
         xs = coords[x0:x0 + TILE]
@@ -347,13 +341,9 @@ def rasterize_backward(means2d, conics, colors, opacities, depths, offsets, pair
                     acc[_DBL + lane] += g2 * w
                     acc[_DZ + lane] += gd * w
                     # d(out)/d(alpha) = T c - (what is behind) / (1 - alpha); the silhouette: T_final / (1 - alpha)
-                    dalpha = (t_before * (g0 * cr + g1 * cg + g2 * cb + gd * z)
-                              - (g0 * B[_S0 + p] + g1 * B[_S1 + p] + g2 * B[_S2 + p] + gd * B[_SD + p]
-                                 - B[_GS + p] * B[_TN + p]) * inv)
-                    B[_S0 + p] += w * cr
-                    B[_S1 + p] += w * cg
-                    B[_S2 + p] += w * cb
-                    B[_SD + p] += w * z
+                    g_dot_c = g0 * cr + g1 * cg + g2 * cb + gd * z
+                    dalpha = t_before * g_dot_c - (B[_BEHIND + p] - B[_SIL + p]) * inv
+                    B[_BEHIND + p] += w * g_dot_c
                     dalpha = dalpha if hit & (raw < alpha_max) else zero  # alpha clamped at 0.99: no gradient
                     acc[_DO + lane] += dalpha * G
                     dpower = dalpha * raw
