@@ -162,6 +162,8 @@ def test_depth_order_is_nearest_first_with_ties_in_index_order():
     np.testing.assert_array_equal(depth_order(depths), np.argsort(depths, kind="stable"))
     tied = np.array([3.0, 1.0, 3.0, 2.0, 1.0, 3.0], np.float32)  # clones of a Gaussian share its depth
     assert depth_order(tied).tolist() == [1, 4, 3, 0, 2, 5]
+    many_ties = np.random.default_rng(1).integers(0, 50, 5000).astype(np.float32)  # runs of ~100 equal depths
+    np.testing.assert_array_equal(depth_order(many_ties), np.argsort(many_ties, kind="stable"))
 
 
 def _mapping_like_scene(n, width, height, dtype):

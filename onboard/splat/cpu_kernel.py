@@ -70,6 +70,26 @@ def _exp_neg_overload(x):
 
 
 @njit(cache=True)
+def order_ties_by_index(order, ranked):
+    """In place: within each run of equal values of ``ranked`` (the keys in ``order``'s order), sort ``order``
+    ascending (insertion sort: the runs are short), so that a fast unstable sort ends as a stable one."""
+    i = 0
+    n = order.shape[0]
+    while i < n:
+        j = i + 1
+        while j < n and ranked[j] == ranked[i]:
+            j += 1
+        for k in range(i + 1, j):
+            value = order[k]
+            m = k - 1
+            while m >= i and order[m] > value:
+                order[m + 1] = order[m]
+                m -= 1
+            order[m + 1] = value
+        i = j
+
+
+@njit(cache=True)
 def _tile_touches(u, v, a, b, c, limit, x0, y0):
     """Whether the tile's pixel rectangle [x0, x0+15] x [y0, y0+15] reaches the ellipse d^T conic d <= limit
     (where the Gaussian's alpha is at least 1/255: limit = 2 ln(255 o)), minimised exactly over the rectangle

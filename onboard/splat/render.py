@@ -43,12 +43,11 @@ class RenderOutput:
 
 def depth_order(depths: np.ndarray) -> np.ndarray:
     """(N,) -> (N,) int64 indices, nearest first; equal depths in index order (as a stable sort, the reference's
-    rule). numpy's default sort is ~6x faster than its stable one at 200k: used when no two depths are equal."""
-    order = np.argsort(depths)
-    ranked = depths[order]
-    if np.any(ranked[1:] == ranked[:-1]):
-        order = np.argsort(depths, kind="stable")
-    return order.astype(np.int64)
+    rule). numpy's default sort, ~6x faster than its stable one at 200k, then each run of equal depths (a float32
+    map of 20k Gaussians has a few) is put in index order."""
+    order = np.argsort(depths).astype(np.int64)
+    cpu_kernel.order_ties_by_index(order, depths[order])
+    return order
 
 
 class _RasterizeCPU(torch.autograd.Function):
