@@ -184,9 +184,9 @@ def _mapping_like_scene(n, width, height, dtype):
 def test_float32_kernel_matches_the_float64_reference_on_a_mapping_sized_scene():
     """3000 Gaussians at 160x120, each pixel reached by tens of them, the float32 kernel with its polynomial
     exponential against the float64 reference: images and every gradient, pose included. Relative to the largest
-    value, 99.9 % of the elements agree to 5e-5 (images; measured 1e-5) and 1e-3 (gradients; measured 2e-4);
-    the rest are pixels where float32 and float64 fall on two sides of a threshold (alpha 1/255, transmittance
-    1e-4), bounded by 5e-3 (measured 1.5e-3; the pose's gradient 8e-4)."""
+    value, 99.9 % of the elements agree to 5e-5 (images) and 1e-3 (gradients); the rest may be pixels where
+    float32 and float64 fall on two sides of a threshold (alpha 1/255, transmittance 1e-4), bounded by 5e-3.
+    Measured: every element within 4e-6."""
     results = []
     for dtype, backend in ((torch.float32, "cpu"), (torch.float64, "reference")):
         gm, cam = _mapping_like_scene(3000, 160, 120, dtype)

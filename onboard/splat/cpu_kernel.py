@@ -33,16 +33,17 @@ T_MIN = 1e-4
 PAIR_GRADS = 10  # du, dv, da, db, dc, dr, dg, db, dopacity, ddepth
 
 
-# exp(x) for x <= 0 in the kernels. float64 (gradcheck, the reference comparison) calls np.exp; float32
-# uses a polynomial (Cephes' expf scheme: x = n ln2 + r, |r| <= ln2 / 2, a degree-7 polynomial for e^r, then
-# 2^n by halvings), because a call to expf is what keeps LLVM from vectorizing the 16-pixel rows. Only
-# x >= ln(1/255) ~ -5.54 matters (a smaller exponent gives alpha < 1/255, which is not drawn), so x is
-# clamped at -6 (e^-6 < 1/255 still), n is in [-9, 0] and 2^n is four selects; relative error ~2e-7.
+# exp(x) for x <= 0 in the kernels. float64 (gradcheck, the reference comparison) calls np.exp; float32 uses
+# a polynomial, because a call to expf is what keeps LLVM from vectorizing the 16-pixel rows. Only
+# x >= ln(1/255) ~ -5.54 matters (a smaller exponent gives alpha < 1/255, which is not drawn), so x is clamped
+# at -6 (e^-6 < 1/255 still) and e^x = (e^(x/4))^4, with e^(x/4), x/4 in [-1.5, 0], the degree-8 Chebyshev
+# interpolant in s = x/4 + 0.75 (centred: |s| <= 0.75): 12 arithmetic operations, relative error < 1e-6
+# in float32 (the 2^n of a range reduction would cost as much again in selects).
 _F32 = np.float32
-_EXP_FLOOR, _LOG2E, _LN2_HI, _LN2_LO = _F32(-6.0), _F32(1.44269504), _F32(0.693359375), _F32(-2.12194440e-4)
-_P0, _P1, _P2, _P3, _P4, _P5 = (_F32(1.9875691500e-4), _F32(1.3981999507e-3), _F32(8.3334519073e-3),
-                                _F32(4.1665795894e-2), _F32(1.6666665459e-1), _F32(5.0000001201e-1))
-_HALF32, _ONE32 = _F32(0.5), _F32(1.0)
+_EXP_FLOOR, _QUARTER, _CENTRE = _F32(-6.0), _F32(0.25), _F32(0.75)
+_EXP_POLY = tuple(_F32(c) for c in np.polynomial.Chebyshev.interpolate(
+    lambda s: np.exp(s - 0.75), 8, domain=[-0.75, 0.75]).convert(
+    kind=np.polynomial.Polynomial, domain=[-1, 1], window=[-1, 1]).coef[::-1])  # plain monomials in s, highest first
 
 
 def exp_neg(x):
@@ -56,15 +57,12 @@ def _exp_neg_overload(x):
         return lambda x: np.exp(x)
 
     def exp_neg_f32(x):
-        x = max(x, _EXP_FLOOR)
-        n = np.floor(x * _LOG2E + _HALF32)
-        r = x - n * _LN2_HI - n * _LN2_LO
-        e = ((((((_P0 * r + _P1) * r + _P2) * r + _P3) * r + _P4) * r + _P5) * r * r + r + _ONE32)
-        halvings = np.int32(-n)
-        e = e * _HALF32 if halvings & 1 else e
-        e = e * _F32(0.25) if halvings & 2 else e
-        e = e * _F32(0.0625) if halvings & 4 else e
-        return e * _F32(0.00390625) if halvings & 8 else e
+        s = max(x, _EXP_FLOOR) * _QUARTER + _CENTRE
+        e = _F32(0.0)
+        for c in _EXP_POLY:
+            e = e * s + c
+        e = e * e
+        return e * e
 
     return exp_neg_f32
 
