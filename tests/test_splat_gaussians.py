@@ -89,3 +89,15 @@ def test_truncated_and_non_finite_ply_are_rejected_naming_the_file(tmp_path):
     (tmp_path / "text.ply").write_text("hello")
     with pytest.raises(PlyError, match="not a PLY file"):
         load_ply(tmp_path / "text.ply")
+
+
+def test_check_finite_names_nan_and_infinity_and_accepts_finite_values_whose_sum_overflows():
+    gm = GaussianMap.create(torch.zeros(3, 3), torch.full((3,), 0.1), torch.zeros(3, 3), torch.full((3,), 0.5))
+    with torch.no_grad():
+        gm.colors[:] = 3e38  # finite, but their float32 sum is infinite
+    gm.check_finite()
+    for bad in (float("nan"), float("inf")):
+        with torch.no_grad():
+            gm.colors[1, 2] = bad
+        with pytest.raises(ValueError, match="colors holds 1 non-finite"):
+            gm.check_finite()

@@ -106,7 +106,9 @@ class GaussianMap:
     def check_finite(self) -> None:
         """ValueError naming the attribute when a parameter holds NaN or infinity."""
         for name, p in self.parameters().items():
-            if not torch.isfinite(p).all():
+            # a NaN or infinity makes the sum non-finite: one reduction, and the element-wise test only then
+            # (an overflowing sum of finite values is told apart there)
+            if not torch.isfinite(p.detach().sum()) and not torch.isfinite(p).all():
                 raise ValueError(f"GaussianMap.{name} holds {int((~torch.isfinite(p)).sum())} non-finite values")
 
     # -- add / remove / select ----------------------------------------------------------------
