@@ -95,84 +95,86 @@ def project_forward(means, scales, rotations, opacities, R_cw, t_cw, fx, fy, cx,
 @njit(parallel=True, cache=True)
 def project_backward(means, scales, rotations, R_cw, t_cw, fx, fy, lims, radii, g_means2d, g_conics, g_depths):
     """Gradients of the drawn Gaussians (radii > 0; the others get none from the rasterizer) -> means (N, 3),
-    scales (N, 3), rotations (N, 4), and per Gaussian its share of the camera's (N, 12): R_cw row-major, t_cw."""
+    scales (N, 3), rotations (N, 4), and the camera's in parts to be summed (C, 12): R_cw row-major, t_cw."""
     n = means.shape[0]
     dtype = means.dtype
     gm = np.zeros((n, 3), dtype)
     gs = np.zeros((n, 3), dtype)
     gq = np.zeros((n, 4), dtype)
-    gcam = np.zeros((n, 12), dtype)
-    for g in prange(n):
-        if radii[g] <= 0:
-            continue
-        m = means[g]
-        px, py, z = _camera_point(m, R_cw, t_cw)
-        z_safe = z  # drawn: in front
-        inv_z = 1.0 / z_safe
-        w0, w1, xr, yr, x_free, y_free = _jacobian_rows(px, py, z_safe, R_cw, fx, fy, lims)
-        s, q = scales[g], rotations[g]
-        R = _rotmat(q)
-        m0, m1, d0, d1 = _screen_rows(w0, w1, R, s)
-        a = m0[0] * m0[0] + m0[1] * m0[1] + m0[2] * m0[2] + DILATION_PX2
-        b = m0[0] * m1[0] + m0[1] * m1[1] + m0[2] * m1[2]
-        c = m1[0] * m1[0] + m1[1] * m1[1] + m1[2] * m1[2] + DILATION_PX2
-        det = a * c - b * b
-        # conic (c, -b, a) / det -> the 2D covariance (a, b, c)
-        gA, gB, gC = g_conics[g, 0], g_conics[g, 1], g_conics[g, 2]
-        inv_det2 = 1.0 / (det * det)
-        ga = (-gA * c * c + gB * b * c - gC * b * b) * inv_det2
-        gb = (2 * gA * b * c - gB * (det + 2 * b * b) + 2 * gC * a * b) * inv_det2
-        gc = (-gA * b * b + gB * a * b - gC * a * a) * inv_det2
-        # a = |m0|^2, b = m0 . m1, c = |m1|^2 -> m0_j = d0_j s_j, m1_j = d1_j s_j (scalars and tuples only: an
-        # array allocated per Gaussian would cost more than the arithmetic)
-        gm0 = (2 * ga * m0[0] + gb * m1[0], 2 * ga * m0[1] + gb * m1[1], 2 * ga * m0[2] + gb * m1[2])
-        gm1 = (gb * m0[0] + 2 * gc * m1[0], gb * m0[1] + 2 * gc * m1[1], gb * m0[2] + 2 * gc * m1[2])
-        for j in range(3):
-            gs[g, j] = gm0[j] * d0[j] + gm1[j] * d1[j]
-        t0 = (gm0[0] * s[0], gm0[1] * s[1], gm0[2] * s[2])
-        t1 = (gm1[0] * s[0], gm1[1] * s[1], gm1[2] * s[2])
-        # d0_j = sum_i w0_i R[i, j]: to w0, w1 and to the Gaussian's rotation R (row-major)
-        gw0 = (t0[0] * R[0] + t0[1] * R[1] + t0[2] * R[2], t0[0] * R[3] + t0[1] * R[4] + t0[2] * R[5],
-               t0[0] * R[6] + t0[1] * R[7] + t0[2] * R[8])
-        gw1 = (t1[0] * R[0] + t1[1] * R[1] + t1[2] * R[2], t1[0] * R[3] + t1[1] * R[4] + t1[2] * R[5],
-               t1[0] * R[6] + t1[1] * R[7] + t1[2] * R[8])
-        gR = (t0[0] * w0[0] + t1[0] * w1[0], t0[1] * w0[0] + t1[1] * w1[0], t0[2] * w0[0] + t1[2] * w1[0],
-              t0[0] * w0[1] + t1[0] * w1[1], t0[1] * w0[1] + t1[1] * w1[1], t0[2] * w0[1] + t1[2] * w1[1],
-              t0[0] * w0[2] + t1[0] * w1[2], t0[1] * w0[2] + t1[1] * w1[2], t0[2] * w0[2] + t1[2] * w1[2])
-        w, x, y, zq = q[0], q[1], q[2], q[3]
-        gq[g, 0] = 2 * (-zq * gR[1] + y * gR[2] + zq * gR[3] - x * gR[5] - y * gR[6] + x * gR[7])
-        gq[g, 1] = 2 * (y * gR[1] + zq * gR[2] + y * gR[3] - 2 * x * gR[4] - w * gR[5] + zq * gR[6] + w * gR[7]
-                        - 2 * x * gR[8])
-        gq[g, 2] = 2 * (-2 * y * gR[0] + x * gR[1] + w * gR[2] + x * gR[3] + zq * gR[5] - w * gR[6] + zq * gR[7]
-                        - 2 * y * gR[8])
-        gq[g, 3] = 2 * (-2 * zq * gR[0] - w * gR[1] + x * gR[2] + w * gR[3] - 2 * zq * gR[4] + y * gR[5]
-                        + x * gR[6] + y * gR[7])
-        # w0 = fx inv_z (R_cw[0] - xr R_cw[2]), w1 = fy inv_z (R_cw[1] - yr R_cw[2])
-        g_inv_z = 0.0
-        g_xr = 0.0
-        g_yr = 0.0
-        for i in range(3):
-            g_inv_z += gw0[i] * fx * (R_cw[0, i] - xr * R_cw[2, i]) + gw1[i] * fy * (R_cw[1, i] - yr * R_cw[2, i])
-            g_xr -= gw0[i] * fx * inv_z * R_cw[2, i]
-            g_yr -= gw1[i] * fy * inv_z * R_cw[2, i]
-            gcam[g, i] += gw0[i] * fx * inv_z
-            gcam[g, 3 + i] += gw1[i] * fy * inv_z
-            gcam[g, 6 + i] -= (gw0[i] * fx * xr + gw1[i] * fy * yr) * inv_z
-        # the ratios x/z, y/z (gradient only inside their clamp) and u = fx x / z + cx, v = fy y / z + cy
-        gu, gv = g_means2d[g, 0], g_means2d[g, 1]
-        g_rx = g_xr if x_free else 0.0
-        g_ry = g_yr if y_free else 0.0
-        g_px = (g_rx + gu * fx) * inv_z
-        g_py = (g_ry + gv * fy) * inv_z
-        g_inv_z += (g_rx + gu * fx) * px + (g_ry + gv * fy) * py
-        g_pz = g_depths[g] - g_inv_z * inv_z * inv_z
-        # p = R_cw m + t_cw
-        gp = (g_px, g_py, g_pz)
-        for i in range(3):
-            gm[g, i] = R_cw[0, i] * gp[0] + R_cw[1, i] * gp[1] + R_cw[2, i] * gp[2]
-            for k in range(3):
-                gcam[g, 3 * i + k] += gp[i] * m[k]
-            gcam[g, 9 + i] = gp[i]
+    n_chunks = min(n, 64)  # a few per thread: the camera's share is summed per chunk, not kept per Gaussian
+    gcam = np.zeros((n_chunks, 12), dtype)
+    for chunk in prange(n_chunks):
+        for g in range(chunk * n // n_chunks, (chunk + 1) * n // n_chunks):
+            if radii[g] <= 0:
+                continue
+            m = means[g]
+            px, py, z = _camera_point(m, R_cw, t_cw)
+            z_safe = z  # drawn: in front
+            inv_z = 1.0 / z_safe
+            w0, w1, xr, yr, x_free, y_free = _jacobian_rows(px, py, z_safe, R_cw, fx, fy, lims)
+            s, q = scales[g], rotations[g]
+            R = _rotmat(q)
+            m0, m1, d0, d1 = _screen_rows(w0, w1, R, s)
+            a = m0[0] * m0[0] + m0[1] * m0[1] + m0[2] * m0[2] + DILATION_PX2
+            b = m0[0] * m1[0] + m0[1] * m1[1] + m0[2] * m1[2]
+            c = m1[0] * m1[0] + m1[1] * m1[1] + m1[2] * m1[2] + DILATION_PX2
+            det = a * c - b * b
+            # conic (c, -b, a) / det -> the 2D covariance (a, b, c)
+            gA, gB, gC = g_conics[g, 0], g_conics[g, 1], g_conics[g, 2]
+            inv_det2 = 1.0 / (det * det)
+            ga = (-gA * c * c + gB * b * c - gC * b * b) * inv_det2
+            gb = (2 * gA * b * c - gB * (det + 2 * b * b) + 2 * gC * a * b) * inv_det2
+            gc = (-gA * b * b + gB * a * b - gC * a * a) * inv_det2
+            # a = |m0|^2, b = m0 . m1, c = |m1|^2 -> m0_j = d0_j s_j, m1_j = d1_j s_j (scalars and tuples only: an
+            # array allocated per Gaussian would cost more than the arithmetic)
+            gm0 = (2 * ga * m0[0] + gb * m1[0], 2 * ga * m0[1] + gb * m1[1], 2 * ga * m0[2] + gb * m1[2])
+            gm1 = (gb * m0[0] + 2 * gc * m1[0], gb * m0[1] + 2 * gc * m1[1], gb * m0[2] + 2 * gc * m1[2])
+            for j in range(3):
+                gs[g, j] = gm0[j] * d0[j] + gm1[j] * d1[j]
+            t0 = (gm0[0] * s[0], gm0[1] * s[1], gm0[2] * s[2])
+            t1 = (gm1[0] * s[0], gm1[1] * s[1], gm1[2] * s[2])
+            # d0_j = sum_i w0_i R[i, j]: to w0, w1 and to the Gaussian's rotation R (row-major)
+            gw0 = (t0[0] * R[0] + t0[1] * R[1] + t0[2] * R[2], t0[0] * R[3] + t0[1] * R[4] + t0[2] * R[5],
+                   t0[0] * R[6] + t0[1] * R[7] + t0[2] * R[8])
+            gw1 = (t1[0] * R[0] + t1[1] * R[1] + t1[2] * R[2], t1[0] * R[3] + t1[1] * R[4] + t1[2] * R[5],
+                   t1[0] * R[6] + t1[1] * R[7] + t1[2] * R[8])
+            gR = (t0[0] * w0[0] + t1[0] * w1[0], t0[1] * w0[0] + t1[1] * w1[0], t0[2] * w0[0] + t1[2] * w1[0],
+                  t0[0] * w0[1] + t1[0] * w1[1], t0[1] * w0[1] + t1[1] * w1[1], t0[2] * w0[1] + t1[2] * w1[1],
+                  t0[0] * w0[2] + t1[0] * w1[2], t0[1] * w0[2] + t1[1] * w1[2], t0[2] * w0[2] + t1[2] * w1[2])
+            w, x, y, zq = q[0], q[1], q[2], q[3]
+            gq[g, 0] = 2 * (-zq * gR[1] + y * gR[2] + zq * gR[3] - x * gR[5] - y * gR[6] + x * gR[7])
+            gq[g, 1] = 2 * (y * gR[1] + zq * gR[2] + y * gR[3] - 2 * x * gR[4] - w * gR[5] + zq * gR[6] + w * gR[7]
+                            - 2 * x * gR[8])
+            gq[g, 2] = 2 * (-2 * y * gR[0] + x * gR[1] + w * gR[2] + x * gR[3] + zq * gR[5] - w * gR[6] + zq * gR[7]
+                            - 2 * y * gR[8])
+            gq[g, 3] = 2 * (-2 * zq * gR[0] - w * gR[1] + x * gR[2] + w * gR[3] - 2 * zq * gR[4] + y * gR[5]
+                            + x * gR[6] + y * gR[7])
+            # w0 = fx inv_z (R_cw[0] - xr R_cw[2]), w1 = fy inv_z (R_cw[1] - yr R_cw[2])
+            g_inv_z = 0.0
+            g_xr = 0.0
+            g_yr = 0.0
+            for i in range(3):
+                g_inv_z += gw0[i] * fx * (R_cw[0, i] - xr * R_cw[2, i]) + gw1[i] * fy * (R_cw[1, i] - yr * R_cw[2, i])
+                g_xr -= gw0[i] * fx * inv_z * R_cw[2, i]
+                g_yr -= gw1[i] * fy * inv_z * R_cw[2, i]
+                gcam[chunk, i] += gw0[i] * fx * inv_z
+                gcam[chunk, 3 + i] += gw1[i] * fy * inv_z
+                gcam[chunk, 6 + i] -= (gw0[i] * fx * xr + gw1[i] * fy * yr) * inv_z
+            # the ratios x/z, y/z (gradient only inside their clamp) and u = fx x / z + cx, v = fy y / z + cy
+            gu, gv = g_means2d[g, 0], g_means2d[g, 1]
+            g_rx = g_xr if x_free else 0.0
+            g_ry = g_yr if y_free else 0.0
+            g_px = (g_rx + gu * fx) * inv_z
+            g_py = (g_ry + gv * fy) * inv_z
+            g_inv_z += (g_rx + gu * fx) * px + (g_ry + gv * fy) * py
+            g_pz = g_depths[g] - g_inv_z * inv_z * inv_z
+            # p = R_cw m + t_cw
+            gp = (g_px, g_py, g_pz)
+            for i in range(3):
+                gm[g, i] = R_cw[0, i] * gp[0] + R_cw[1, i] * gp[1] + R_cw[2, i] * gp[2]
+                for k in range(3):
+                    gcam[chunk, 3 * i + k] += gp[i] * m[k]
+                gcam[chunk, 9 + i] += gp[i]
     return gm, gs, gq, gcam
 
 
