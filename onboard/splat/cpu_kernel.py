@@ -285,9 +285,11 @@ def rasterize_forward(means2d, conics, colors, opacities, depths, offsets, pairs
 # the backward's planes (see rasterize_forward)
 _T, _BEHIND, _SIL, _G0, _G1, _G2, _GD = (np.uint64(j * _N) for j in range(7))
 _PLANES = 7
-# the pair's 10 gradients per lane of a row, in their own array (summed once per pair: a horizontal sum per row
-# and gradient costs more than the row)
-_DU, _DV, _DA, _DB, _DC, _DR, _DG, _DBL, _DO, _DZ = (np.uint64(j * TILE) for j in range(PAIR_GRADS))
+# the pair's sums per lane of a row, in their own array (summed once per pair: a horizontal sum per row costs
+# more than the row): dpower, dpower dy, dpower dy^2 (a lane's dx is the same in every row, so these give the
+# mean's and conic's five gradients at the end), then the gradients of opacity, color and depth
+_P0, _P1, _P2, _DO, _DR, _DG, _DBL, _DZ = (np.uint64(j * TILE) for j in range(8))
+_LANE_SUMS = 8
 
 
 @njit(parallel=True, cache=True, fastmath=True, error_model="numpy")  # numpy: 1 / x without a branch
@@ -308,7 +310,7 @@ def rasterize_backward(means2d, conics, colors, opacities, depths, offsets, pair
         # back to front, background included) dotted with the output gradient; the silhouette's gradient times
         # the final transmittance; the color and depth gradients
         B = np.zeros(_PLANES * _N, dtype)
-        acc = np.zeros(PAIR_GRADS * TILE, dtype)
+        acc = np.zeros(_LANE_SUMS * TILE, dtype)
         lastp = np.full(_N, -1, np.int32)  # -1 outside the image: no pair reaches those lanes
         tile_last = -1
         for y in range(y0, y_end):
@@ -337,7 +339,8 @@ def rasterize_backward(means2d, conics, colors, opacities, depths, offsets, pair
                 if lo > hi:
                     continue
                 dy = coords[y] - v
-                cdy = -half * c * dy * dy
+                dy2 = dy * dy
+                cdy = -half * c * dy2
                 bdy = b * dy
                 row = (y - y0) * TILE
                 for i in range(TILE):
@@ -365,19 +368,28 @@ def rasterize_backward(means2d, conics, colors, opacities, depths, offsets, pair
                     dalpha = dalpha if hit & (raw < alpha_max) else zero  # alpha clamped at 0.99: no gradient
                     acc[_DO + lane] += dalpha * G
                     dpower = dalpha * raw
-                    # power = -0.5 (a dx^2 + c dy^2) - b dx dy, with dx = px - u
-                    acc[_DU + lane] += dpower * (a * dx + bdy)
-                    acc[_DV + lane] += dpower * (b * dx + c * dy)
-                    acc[_DA + lane] += dpower * (-half * dx * dx)
-                    acc[_DB + lane] += dpower * (-dx * dy)
-                    acc[_DC + lane] += dpower * (-half * dy * dy)
-            for j in range(PAIR_GRADS):  # du, dv, da, db, dc, dr, dg, db, dopacity, ddepth
+                    acc[_P0 + lane] += dpower
+                    acc[_P1 + lane] += dpower * dy
+                    acc[_P2 + lane] += dpower * dy2
+            # power = -0.5 (a dx^2 + c dy^2) - b dx dy, dx = px - u: d/du = dpower (a dx + b dy), d/dv = dpower
+            # (b dx + c dy), d/da = -dpower dx^2 / 2, d/db = -dpower dx dy, d/dc = -dpower dy^2 / 2
+            s_dx = s_dx2 = s_dy = s_dxdy = s_dy2 = zero
+            for i in range(TILE):
+                lane = np.uint64(i)
+                dx = xs[lane] - u
+                s_dx += acc[_P0 + lane] * dx
+                s_dx2 += acc[_P0 + lane] * dx * dx
+                s_dy += acc[_P1 + lane]
+                s_dxdy += acc[_P1 + lane] * dx
+                s_dy2 += acc[_P2 + lane]
+            out[k, 0], out[k, 1] = a * s_dx + b * s_dy, b * s_dx + c * s_dy
+            out[k, 2], out[k, 3], out[k, 4] = -half * s_dx2, -s_dxdy, -half * s_dy2
+            for j, q in enumerate((_DR, _DG, _DBL, _DO, _DZ)):  # -> slots 5..9: color (3), opacity, depth
                 total = zero
                 for i in range(TILE):
-                    q = np.uint64(j * TILE + i)
-                    total += acc[q]
-                    acc[q] = zero
-                out[k, j] = total
+                    total += acc[q + np.uint64(i)]
+                out[k, 5 + j] = total
+            acc[:] = zero
     return out
 
 
