@@ -286,10 +286,11 @@ def rasterize_forward(means2d, conics, colors, opacities, depths, offsets, pairs
 _T, _BEHIND, _SIL, _G0, _G1, _G2, _GD = (np.uint64(j * _N) for j in range(7))
 _PLANES = 7
 # the pair's sums per lane of a row, in their own array (summed once per pair: a horizontal sum per row costs
-# more than the row): dpower, dpower dy, dpower dy^2 (a lane's dx is the same in every row, so these give the
-# mean's and conic's five gradients at the end), then the gradients of opacity, color and depth
-_P0, _P1, _P2, _DO, _DR, _DG, _DBL, _DZ = (np.uint64(j * TILE) for j in range(8))
-_LANE_SUMS = 8
+# more than the row): the opacity's gradient sum(dalpha G), then sum(dpower dy) and sum(dpower dy^2), with
+# dpower = dalpha o G (so sum(dpower) is o times the first; a lane's dx is the same in every row: these give the
+# mean's and conic's five gradients at the end), then the gradients of color and depth
+_DO, _P1, _P2, _DR, _DG, _DBL, _DZ = (np.uint64(j * TILE) for j in range(7))
+_LANE_SUMS = 7
 
 
 @njit(parallel=True, cache=True, fastmath=True, error_model="numpy")  # numpy: 1 / x without a branch
@@ -368,7 +369,6 @@ def rasterize_backward(means2d, conics, colors, opacities, depths, offsets, pair
                     dalpha = dalpha if hit & (raw < alpha_max) else zero  # alpha clamped at 0.99: no gradient
                     acc[_DO + lane] += dalpha * G
                     dpower = dalpha * raw
-                    acc[_P0 + lane] += dpower
                     acc[_P1 + lane] += dpower * dy
                     acc[_P2 + lane] += dpower * dy2
             # power = -0.5 (a dx^2 + c dy^2) - b dx dy, dx = px - u: d/du = dpower (a dx + b dy), d/dv = dpower
@@ -377,11 +377,12 @@ def rasterize_backward(means2d, conics, colors, opacities, depths, offsets, pair
             for i in range(TILE):
                 lane = np.uint64(i)
                 dx = xs[lane] - u
-                s_dx += acc[_P0 + lane] * dx
-                s_dx2 += acc[_P0 + lane] * dx * dx
+                s_dx += acc[_DO + lane] * dx
+                s_dx2 += acc[_DO + lane] * dx * dx
                 s_dy += acc[_P1 + lane]
                 s_dxdy += acc[_P1 + lane] * dx
                 s_dy2 += acc[_P2 + lane]
+            s_dx, s_dx2 = o * s_dx, o * s_dx2  # sum(dpower dx), sum(dpower dx^2)
             out[k, 0], out[k, 1] = a * s_dx + b * s_dy, b * s_dx + c * s_dy
             out[k, 2], out[k, 3], out[k, 4] = -half * s_dx2, -s_dxdy, -half * s_dy2
             for j, q in enumerate((_DR, _DG, _DBL, _DO, _DZ)):  # -> slots 5..9: color (3), opacity, depth
