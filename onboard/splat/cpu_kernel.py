@@ -394,14 +394,18 @@ def rasterize_backward(means2d, conics, colors, opacities, depths, offsets, pair
     return out
 
 
-@njit(cache=True)
-def reduce_pairs(pair_grads, pairs, n_gaussians):
-    """Sum the pair slots per Gaussian -> (N, 10)."""
+@njit(parallel=True, cache=True)
+def reduce_pairs(pair_grads, pairs, n_gaussians, parts):
+    """Sum the pair slots per Gaussian -> (N, 10). Each of ``parts`` (the threads) owns a range of Gaussians (no
+    write races) and reads every pair's Gaussian index, adding only its own."""
     out = np.zeros((n_gaussians, PAIR_GRADS), pair_grads.dtype)
-    for k in range(pairs.shape[0]):
-        g = pairs[k]
-        for j in range(PAIR_GRADS):
-            out[g, j] += pair_grads[k, j]
+    for part in prange(parts):
+        lo, hi = part * n_gaussians // parts, (part + 1) * n_gaussians // parts
+        for k in range(pairs.shape[0]):
+            g = pairs[k]
+            if lo <= g < hi:
+                for j in range(PAIR_GRADS):
+                    out[g, j] += pair_grads[k, j]
     return out
 
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Optional
 
+import numba
 import numpy as np
 import torch
 
@@ -71,7 +72,7 @@ class _RasterizeCPU(torch.autograd.Function):
         dtype = arrays[0].dtype
         grads = [g.contiguous().numpy().astype(dtype, copy=False) for g in (grad_color, grad_depth, grad_silhouette)]
         per_pair = cpu_kernel.rasterize_backward(*arrays, offsets, pairs, width, height, bg, final_t, last, *grads)
-        per_g = torch.from_numpy(cpu_kernel.reduce_pairs(per_pair, pairs, arrays[0].shape[0]))
+        per_g = torch.from_numpy(cpu_kernel.reduce_pairs(per_pair, pairs, arrays[0].shape[0], numba.get_num_threads()))
         return per_g[:, 0:2], per_g[:, 2:5], per_g[:, 5:8], per_g[:, 8], per_g[:, 9], None, None, None, None
 
 
