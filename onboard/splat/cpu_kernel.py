@@ -88,20 +88,20 @@ def order_ties_by_index(order, ranked):
 
 
 @njit(cache=True)
-def _tile_touches(u, v, a, b, c, limit, x0, y0):
+def _tile_touches(u, v, a, b, c, inv_a, inv_c, limit, x0, y0):
     """Whether the tile's pixel rectangle [x0, x0+15] x [y0, y0+15] reaches the ellipse d^T conic d <= limit
     (where the Gaussian's alpha is at least 1/255: limit = 2 ln(255 o)), minimised exactly over the rectangle
-    (center inside, else the best point of each edge: a 1-D quadratic, clamped)."""
+    (center inside, else the best point of each edge: a 1-D quadratic, clamped); inv_a, inv_c = 1 / a, 1 / c."""
     lo_x, hi_x = x0 - u, x0 + TILE - 1.0 - u
     lo_y, hi_y = y0 - v, y0 + TILE - 1.0 - v
     if lo_x <= 0.0 <= hi_x and lo_y <= 0.0 <= hi_y:
         return True
     best = np.inf
     for dx in (lo_x, hi_x):  # vertical edges: minimise over dy
-        dy = min(max(-b * dx / c, lo_y), hi_y)
+        dy = min(max(-b * dx * inv_c, lo_y), hi_y)
         best = min(best, a * dx * dx + 2.0 * b * dx * dy + c * dy * dy)
     for dy in (lo_y, hi_y):  # horizontal edges: minimise over dx
-        dx = min(max(-b * dy / a, lo_x), hi_x)
+        dx = min(max(-b * dy * inv_a, lo_x), hi_x)
         best = min(best, a * dx * dx + 2.0 * b * dx * dy + c * dy * dy)
     return best <= limit
 
@@ -121,26 +121,31 @@ def bin_gaussians(means2d, conics, opacities, radii, order, width, height):
     tiles_y = (height + TILE - 1) // TILE
     n_tiles = tiles_x * tiles_y
     n = order.shape[0]
-    box = np.zeros(n + 1, np.int64)
+    # the Gaussians are read in index order (depth order would be a random walk through memory), each writing its
+    # slots at its rank in the depth order
+    rank = np.empty(n, np.int64)
     for k in prange(n):
-        g = order[k]
+        rank[order[k]] = k
+    box = np.zeros(n + 1, np.int64)
+    for g in prange(n):
         if radii[g] > 0 and opacities[g] * 255.0 > 1.0:
             tx0, tx1, ty0, ty1 = _tile_range(means2d[g, 0], means2d[g, 1], radii[g], tiles_x, tiles_y)
-            box[k + 1] = max(0, tx1 - tx0) * max(0, ty1 - ty0)
+            box[rank[g] + 1] = max(0, tx1 - tx0) * max(0, ty1 - ty0)
     starts = np.cumsum(box)
     pair_tile = np.full(starts[-1], -1, np.int32)  # -1: a tile of the box that the ellipse misses
     pair_gauss = np.empty(starts[-1], np.int32)
-    for k in prange(n):
-        if box[k + 1] == 0:
+    for g in prange(n):
+        j = starts[rank[g]]
+        if starts[rank[g] + 1] == j:
             continue
-        g = order[k]
         u, v = means2d[g, 0], means2d[g, 1]
         limit = 2.0 * np.log(255.0 * opacities[g]) + 1e-6
+        a, b, c = conics[g, 0], conics[g, 1], conics[g, 2]
+        inv_a, inv_c = 1.0 / a, 1.0 / c
         tx0, tx1, ty0, ty1 = _tile_range(u, v, radii[g], tiles_x, tiles_y)
-        j = starts[k]
         for ty in range(ty0, ty1):
             for tx in range(tx0, tx1):
-                if _tile_touches(u, v, conics[g, 0], conics[g, 1], conics[g, 2], limit, tx * TILE, ty * TILE):
+                if _tile_touches(u, v, a, b, c, inv_a, inv_c, limit, tx * TILE, ty * TILE):
                     pair_tile[j] = ty * tiles_x + tx
                     pair_gauss[j] = g
                     j += 1
