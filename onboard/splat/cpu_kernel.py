@@ -8,15 +8,16 @@ Gaussian into that (tile, Gaussian) pair's own slot, summed per Gaussian afterwa
 
 Binning: 16x16 tiles; a Gaussian is listed in every tile of its box (``radii``) that
 the ellipse where its alpha reaches 1/255 enters (exact for each opacity and orientation, and
-tighter than the box); lists are in depth order (one global argsort, then a
-counting sort into tiles).
+tighter than the box); lists are in depth order (one global argsort; the Gaussians are read in
+index order and write their slots at their depth rank, then a counting sort into tiles).
 
 Per tile, the loop runs over its Gaussians front to back and, inside, over the rows of the tile that
 the Gaussian's alpha >= 1/255 ellipse reaches (solved per row; a row its span misses is skipped). A row
 is 16 pixel lanes that LLVM vectorizes (two AVX2 vectors): every test is a select, not a branch, the
 pixel state is indexed without negative-index wrap-around (unsigned), the float32 exponential is a
-polynomial (``exp_neg``; a call to expf would keep the loop scalar), and the backward sums each pair's
-gradients per lane, once per pair. Same rules as ``reference.py``: the alpha test decides every pixel.
+polynomial (``exp_neg``; a call to expf would keep the loop scalar), and the backward keeps seven sums
+per lane and pair, added up once per pair. Same rules as ``reference.py``: the alpha test decides every
+pixel.
 """
 
 from __future__ import annotations
