@@ -42,9 +42,9 @@ PAIR_GRADS = 10  # du, dv, da, db, dc, dr, dg, db, dopacity, ddepth
 # in float32 (the 2^n of a range reduction would cost as much again in selects).
 _F32 = np.float32
 _EXP_FLOOR, _QUARTER, _CENTRE = _F32(-6.0), _F32(0.25), _F32(0.75)
-_EXP_POLY = tuple(_F32(c) for c in np.polynomial.Chebyshev.interpolate(
+_E8, _E7, _E6, _E5, _E4, _E3, _E2, _E1, _E0 = (_F32(c) for c in np.polynomial.Chebyshev.interpolate(
     lambda s: np.exp(s - 0.75), 8, domain=[-0.75, 0.75]).convert(
-    kind=np.polynomial.Polynomial, domain=[-1, 1], window=[-1, 1]).coef[::-1])  # plain monomials in s, highest first
+    kind=np.polynomial.Polynomial, domain=[-1, 1], window=[-1, 1]).coef[::-1])  # plain monomials in s
 
 
 def exp_neg(x):
@@ -59,9 +59,7 @@ def _exp_neg_overload(x):
 
     def exp_neg_f32(x):
         s = max(x, _EXP_FLOOR) * _QUARTER + _CENTRE
-        e = _F32(0.0)
-        for c in _EXP_POLY:
-            e = e * s + c
+        e = ((((((((_E8 * s + _E7) * s + _E6) * s + _E5) * s + _E4) * s + _E3) * s + _E2) * s + _E1) * s + _E0)
         e = e * e
         return e * e
 
@@ -288,8 +286,10 @@ def rasterize_forward(means2d, conics, colors, opacities, depths, offsets, pairs
     return out_color, out_depth, out_t, out_last
 
 
-# the backward's planes (see rasterize_forward)
-_T, _BEHIND, _SIL, _G0, _G1, _G2, _GD = (np.uint64(j * _N) for j in range(7))
+# the backward's planes (see rasterize_forward), each with a padding row after the tile's 16: the backward works
+# on two rows at a time, and when a pair's last row has no partner the second is the padding, masked
+_PLANE = _N + TILE
+_T, _BEHIND, _SIL, _G0, _G1, _G2, _GD = (np.uint64(j * _PLANE) for j in range(7))
 _PLANES = 7
 # the pair's sums per lane of a row, in their own array (summed once per pair: a horizontal sum per row costs
 # more than the row): the opacity's gradient sum(dalpha G), then sum(dpower dy) and sum(dpower dy^2), with
@@ -299,11 +299,33 @@ _DO, _P1, _P2, _DR, _DG, _DBL, _DZ = (np.uint64(j * TILE) for j in range(7))
 _LANE_SUMS = 7
 
 
+@njit(cache=True, inline="always")
+def _undo(B, lastp, p, valid, k, power, o, cr, cg, cb, z, alpha_max, alpha_min, one, zero):
+    """Undo pair ``k`` at pixel ``p`` of the backward's tile buffer ``B`` (back to front; ``valid``: the row is one
+    the pair reaches) -> its weight times the color and depth gradients (4), dalpha G, dalpha o G (dpower)."""
+    G = exp_neg(power)
+    raw = o * G
+    alpha = min(alpha_max, raw)
+    hit = valid & (k <= lastp[p]) & (power <= zero) & (alpha >= alpha_min)
+    inv = one / (one - alpha)
+    t_before = B[_T + p] * inv  # transmittance before this Gaussian
+    w = alpha * t_before if hit else zero
+    B[_T + p] = t_before if hit else B[_T + p]
+    g0, g1, g2, gd = B[_G0 + p], B[_G1 + p], B[_G2 + p], B[_GD + p]
+    # d(out)/d(alpha) = T c - (what is behind) / (1 - alpha); the silhouette: T_final / (1 - alpha)
+    g_dot_c = g0 * cr + g1 * cg + g2 * cb + gd * z
+    dalpha = t_before * g_dot_c - (B[_BEHIND + p] - B[_SIL + p]) * inv
+    B[_BEHIND + p] += w * g_dot_c
+    dalpha = dalpha if hit & (raw < alpha_max) else zero  # alpha clamped at 0.99: no gradient
+    return g0 * w, g1 * w, g2 * w, gd * w, dalpha * G, dalpha * raw
+
+
 @njit(parallel=True, cache=True, fastmath=True, error_model="numpy")  # numpy: 1 / x without a branch
 def rasterize_backward(means2d, conics, colors, opacities, depths, offsets, pairs, width, height, background,
                        final_t, last, grad_color, grad_depth, grad_silhouette):
     """Gradient of each (tile, Gaussian) pair -> (P, 10): du, dv, da, db, dc, dcolor (3), dopacity, ddepth.
-    Back to front over the rows each Gaussian reached in the forward, 16 lanes a row as in the forward."""
+    Back to front over the rows each Gaussian reached in the forward, 16 lanes a row as in the forward, two rows
+    per step (``_undo`` per pixel)."""
     dtype = means2d.dtype
     tiles_x = (width + TILE - 1) // TILE
     n_tiles = offsets.shape[0] - 1
@@ -316,9 +338,9 @@ def rasterize_backward(means2d, conics, colors, opacities, depths, offsets, pair
         # planes: the transmittance behind the Gaussian being undone; what is behind it (color and depth accumulated
         # back to front, background included) dotted with the output gradient; the silhouette's gradient times
         # the final transmittance; the color and depth gradients
-        B = np.zeros(_PLANES * _N, dtype)
+        B = np.zeros(_PLANES * _PLANE, dtype)
         acc = np.zeros(_LANE_SUMS * TILE, dtype)
-        lastp = np.full(_N, -1, np.int32)  # -1 outside the image: no pair reaches those lanes
+        lastp = np.full(_PLANE, -1, np.int32)  # -1 outside the image and in the padding: no pair reaches it
         tile_last = -1
         for y in range(y0, y_end):
             for x in range(x0, x_end):
@@ -341,42 +363,40 @@ def rasterize_backward(means2d, conics, colors, opacities, depths, offsets, pair
             limit = 2.0 * np.log(255.0 * o)
             cr, cg, cb, z = colors[g, 0], colors[g, 1], colors[g, 2], depths[g]
             ya, yb = _row_range(v, a, b, c, limit, y0, y_end)
-            for y in range(ya, yb):
+            for y in range(ya, yb, 2):  # two rows at a time: the lane sums are added once per two rows
                 lo, hi = _row_span(u, v, a, b, c, limit, y, x0)
-                if lo > hi:
+                valid0 = lo <= hi
+                valid1 = False
+                if y + 1 < yb:
+                    lo1, hi1 = _row_span(u, v, a, b, c, limit, y + 1, x0)
+                    valid1 = lo1 <= hi1
+                if not (valid0 or valid1):
                     continue
                 dy = coords[y] - v
                 dy2 = dy * dy
                 cdy = -half * c * dy2
                 bdy = b * dy
+                dyb = dy + one
+                dy2b = dyb * dyb
+                cdyb = -half * c * dy2b
+                bdyb = b * dyb
                 row = (y - y0) * TILE
                 for i in range(TILE):
                     p = np.uint64(row + i)  # unsigned: no negative-index wrap, so LLVM vectorizes
+                    q = p + np.uint64(TILE)  # the next row (the padding row when the pair has none)
                     lane = np.uint64(i)
                     dx = xs[i] - u
-                    power = -half * a * dx * dx + cdy - bdy * dx
-                    G = exp_neg(power)
-                    raw = o * G
-                    alpha = min(alpha_max, raw)
-                    hit = (k <= lastp[p]) & (power <= zero) & (alpha >= alpha_min)
-                    inv = one / (one - alpha)
-                    t_before = B[_T + p] * inv  # transmittance before this Gaussian
-                    w = alpha * t_before if hit else zero
-                    B[_T + p] = t_before if hit else B[_T + p]
-                    g0, g1, g2, gd = B[_G0 + p], B[_G1 + p], B[_G2 + p], B[_GD + p]
-                    acc[_DR + lane] += g0 * w
-                    acc[_DG + lane] += g1 * w
-                    acc[_DBL + lane] += g2 * w
-                    acc[_DZ + lane] += gd * w
-                    # d(out)/d(alpha) = T c - (what is behind) / (1 - alpha); the silhouette: T_final / (1 - alpha)
-                    g_dot_c = g0 * cr + g1 * cg + g2 * cb + gd * z
-                    dalpha = t_before * g_dot_c - (B[_BEHIND + p] - B[_SIL + p]) * inv
-                    B[_BEHIND + p] += w * g_dot_c
-                    dalpha = dalpha if hit & (raw < alpha_max) else zero  # alpha clamped at 0.99: no gradient
-                    acc[_DO + lane] += dalpha * G
-                    dpower = dalpha * raw
-                    acc[_P1 + lane] += dpower * dy
-                    acc[_P2 + lane] += dpower * dy2
+                    r0, r1, r2, rd, ro, rp = _undo(B, lastp, p, valid0, k, -half * a * dx * dx + cdy - bdy * dx, o, cr,
+                                                   cg, cb, z, alpha_max, alpha_min, one, zero)
+                    s0, s1, s2, sd, so, sp = _undo(B, lastp, q, valid1, k, -half * a * dx * dx + cdyb - bdyb * dx, o,
+                                                   cr, cg, cb, z, alpha_max, alpha_min, one, zero)
+                    acc[_DR + lane] += r0 + s0
+                    acc[_DG + lane] += r1 + s1
+                    acc[_DBL + lane] += r2 + s2
+                    acc[_DZ + lane] += rd + sd
+                    acc[_DO + lane] += ro + so
+                    acc[_P1 + lane] += rp * dy + sp * dyb
+                    acc[_P2 + lane] += rp * dy2 + sp * dy2b
             # power = -0.5 (a dx^2 + c dy^2) - b dx dy, dx = px - u: d/du = dpower (a dx + b dy), d/dv = dpower
             # (b dx + c dy), d/da = -dpower dx^2 / 2, d/db = -dpower dx dy, d/dc = -dpower dy^2 / 2
             s_dx = s_dx2 = s_dy = s_dxdy = s_dy2 = zero
