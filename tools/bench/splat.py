@@ -48,14 +48,16 @@ def step(gm: GaussianMap, cam: PinholeIntrinsics, backend: str) -> None:
     loss.backward()
 
 
-def timed(fn, repeats: int) -> float:
+def timed(fn, repeats: int) -> tuple[float, float]:
+    """(median, best) ms of ``repeats`` calls after a warm-up call. The best shows what the code does when the
+    shared machine's other load leaves it alone; the median what a run meets."""
     fn()
     ts = []
     for _ in range(repeats):
         t0 = time.perf_counter()
         fn()
         ts.append(time.perf_counter() - t0)
-    return 1e3 * float(np.median(ts))
+    return 1e3 * float(np.median(ts)), 1e3 * float(np.min(ts))
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -72,16 +74,17 @@ def main(argv: list[str] | None = None) -> None:
     warm_s = time.perf_counter() - t0
     print(f"first call: {float(cold.stdout):.1f} s with an empty numba cache (compile), {warm_s:.1f} s from the "
           f"cache\n")
-    print("| case | target | cpu kernel, 2 threads | 1 thread | pure torch | torch / kernel | pairs | workspace |")
+    print("| case | target | cpu kernel, 2 threads: median (best) of 7 | 1 thread | pure torch | torch / kernel | pairs "
+          "| workspace |")
     print("|---|---|---|---|---|---|---|---|")
     for i, ((w, h), n) in enumerate(CASES[:1] if a.quick else CASES):
         gm, cam = scene(n, w, h)
         cpu_kernel.set_threads(2)
-        kernel_ms = timed(lambda: step(gm, cam, "cpu"), 5)
+        kernel_ms, best_ms = timed(lambda: step(gm, cam, "cpu"), 7)
         cpu_kernel.set_threads(1)
-        one_ms = timed(lambda: step(gm, cam, "cpu"), 3)
+        one_ms = timed(lambda: step(gm, cam, "cpu"), 3)[0]
         cpu_kernel.set_threads(2)
-        torch_ms = timed(lambda: step(gm, cam, "reference"), 1) if i == 0 else float("nan")
+        torch_ms = timed(lambda: step(gm, cam, "reference"), 1)[0] if i == 0 else float("nan")
         with torch.no_grad():
             from onboard.splat.projection import project
 
@@ -94,7 +97,7 @@ def main(argv: list[str] | None = None) -> None:
         ratio = torch_ms / kernel_ms
         torch_txt = "not run (minutes)" if np.isnan(torch_ms) else f"{torch_ms:.0f} ms"
         ratio_txt = "" if np.isnan(ratio) else f"{ratio:.1f}x"
-        print(f"| {w}x{h}, {n // 1000}k | <= {TARGET_MS[i]} ms | {kernel_ms:.0f} ms | {one_ms:.0f} ms "
+        print(f"| {w}x{h}, {n // 1000}k | <= {TARGET_MS[i]} ms | {kernel_ms:.0f} ms ({best_ms:.0f}) | {one_ms:.0f} ms "
               f"({one_ms / kernel_ms:.2f}x) | {torch_txt} | {ratio_txt} | {pairs.size / 1e6:.2f} M | "
               f"{workspace_mb:.0f} MB |", flush=True)
 
