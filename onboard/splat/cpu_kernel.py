@@ -12,12 +12,12 @@ tighter than the box); lists are in depth order (one global argsort; the Gaussia
 index order and write their slots at their depth rank, then a counting sort into tiles).
 
 Per tile, the loop runs over its Gaussians front to back and, inside, over the rows of the tile that
-the Gaussian's alpha >= 1/255 ellipse reaches (solved per row; a row its span misses is skipped). A row
-is 16 pixel lanes that LLVM vectorizes (two AVX2 vectors): every test is a select, not a branch, the
-pixel state is indexed without negative-index wrap-around (unsigned), the float32 exponential is a
-polynomial (``exp_neg``; a call to expf would keep the loop scalar), and the backward keeps seven sums
-per lane and pair, added up once per pair. Same rules as ``reference.py``: the alpha test decides every
-pixel.
+the Gaussian's alpha >= 1/255 ellipse reaches (solved per row; a row its span misses is masked), two
+rows per step. A row is 16 pixel lanes that LLVM vectorizes (two AVX2 vectors): every test is a select,
+not a branch, the pixel state is indexed without negative-index wrap-around (unsigned), the float32
+exponential is a polynomial (``exp_neg``; a call to expf would keep the loop scalar), and the backward
+keeps seven sums per lane and pair, added up once per pair. Same rules as ``reference.py``: the alpha
+test decides every pixel.
 """
 
 from __future__ import annotations
@@ -201,17 +201,53 @@ def _row_span(u, v, a, b, c, limit, y, x0):
 
 
 # a tile's per-pixel state lives in one buffer of planes of 256 pixels, so that LLVM sees one array at constant
-# offsets (separate arrays each need run-time overlap checks against the others, at every row)
+# offsets (separate arrays each need run-time overlap checks against the others, at every row); each plane has a
+# padding row after the tile's 16: both kernels work on two rows at a time, and when a pair's last row has no
+# partner the second is the padding, masked
 _N = TILE * TILE
-_C0, _C1, _C2, _D, _LIVE = (np.uint64(j * _N) for j in range(1, 6))  # plane 0: the transmittance
+_PLANE = _N + TILE
+_C0, _C1, _C2, _D, _LIVE = (np.uint64(j * _PLANE) for j in range(1, 6))  # plane 0: the transmittance
 _FORWARD_PLANES = 6
+
+
+@njit(cache=True, inline="always")
+def _rows_reached(u, v, a, b, c, limit, y, yb, x0):
+    """Whether the ellipse d^T conic d <= limit reaches the tile (columns x0..x0+15) in row y, and in row y + 1
+    (false when y + 1 is past the pair's rows, yb)."""
+    lo, hi = _row_span(u, v, a, b, c, limit, y, x0)
+    if y + 1 >= yb:
+        return lo <= hi, False
+    lo1, hi1 = _row_span(u, v, a, b, c, limit, y + 1, x0)
+    return lo <= hi, lo1 <= hi1
+
+
+@njit(cache=True, inline="always")
+def _blend(F, last, p, valid, k, power, o, cr, cg, cb, z, alpha_max, alpha_min, t_min, one, zero):
+    """Blend pair ``k`` into pixel ``p`` of the forward's tile buffer ``F`` (``valid``: the row is one the pair
+    reaches) -> 1 when the pixel saturates here (it stops before this Gaussian), else 0."""
+    alpha = min(alpha_max, o * exp_neg(power))
+    t = F[p]
+    test_t = t * (one - alpha)
+    hit = valid & (F[_LIVE + p] > zero) & (power <= zero) & (alpha >= alpha_min)
+    stop = hit & (test_t < t_min)
+    use = hit & (test_t >= t_min)
+    w = alpha * t if use else zero
+    F[_C0 + p] += w * cr
+    F[_C1 + p] += w * cg
+    F[_C2 + p] += w * cb
+    F[_D + p] += w * z
+    F[p] = test_t if use else t
+    last[p] = k if use else last[p]
+    F[_LIVE + p] = zero if stop else F[_LIVE + p]
+    return one if stop else zero
 
 
 @njit(parallel=True, cache=True, fastmath=True)
 def rasterize_forward(means2d, conics, colors, opacities, depths, offsets, pairs, width, height, background):
     """-> color (H, W, 3), depth (H, W), final transmittance (H, W), last contributing pair (H, W) int32
-    (-1: none). Each Gaussian visits the rows of its alpha >= 1/255 ellipse; a row is one 16-lane vector
-    (every test a select, no branch), skipped when its span misses the tile."""
+    (-1: none). Each Gaussian visits the rows of its alpha >= 1/255 ellipse, two per step (``_blend`` per
+    pixel); a row is 16 vectorized lanes (every test a select, no branch), masked when its span misses the
+    tile."""
     dtype = means2d.dtype
     tiles_x = (width + TILE - 1) // TILE
     n_tiles = offsets.shape[0] - 1
@@ -226,9 +262,9 @@ def rasterize_forward(means2d, conics, colors, opacities, depths, offsets, pairs
     for tile in prange(n_tiles):
         x0, y0, x_end, y_end = _tile_bounds(tile, tiles_x, width, height)
         # planes: transmittance, color, depth, live (1: inside the image and not yet saturated)
-        F = np.zeros(_FORWARD_PLANES * _N, dtype)
+        F = np.zeros(_FORWARD_PLANES * _PLANE, dtype)
         F[:_N] = one
-        last = np.full(_N, -1, np.int32)
+        last = np.full(_PLANE, -1, np.int32)  # the padding row stays -1 and not live
         for y in range(y0, y_end):
             for x in range(x0, x_end):
                 F[_LIVE + np.uint64((y - y0) * TILE + (x - x0))] = one
@@ -244,34 +280,26 @@ def rasterize_forward(means2d, conics, colors, opacities, depths, offsets, pairs
             limit = 2.0 * np.log(255.0 * o)
             cr, cg, cb, z = colors[g, 0], colors[g, 1], colors[g, 2], depths[g]
             ya, yb = _row_range(v, a, b, c, limit, y0, y_end)
-            for y in range(ya, yb):
-                lo, hi = _row_span(u, v, a, b, c, limit, y, x0)
-                if lo > hi:
+            for y in range(ya, yb, 2):  # two rows at a time
+                valid0, valid1 = _rows_reached(u, v, a, b, c, limit, y, yb, x0)
+                if not (valid0 or valid1):
                     continue
                 dy = coords[y] - v
                 cdy = -half * c * dy * dy
                 bdy = b * dy
+                dyb = dy + one
+                cdyb = -half * c * dyb * dyb
+                bdyb = b * dyb
                 row = (y - y0) * TILE
                 stopped = zero  # a float count: an int64 one would narrow the vectors
                 for i in range(TILE):
                     p = np.uint64(row + i)  # unsigned: no negative-index wrap, so LLVM vectorizes
                     dx = xs[i] - u
-                    power = -half * a * dx * dx + cdy - bdy * dx
-                    alpha = min(alpha_max, o * exp_neg(power))
-                    t = F[p]
-                    test_t = t * (one - alpha)
-                    hit = (F[_LIVE + p] > zero) & (power <= zero) & (alpha >= alpha_min)
-                    stop = hit & (test_t < t_min)
-                    use = hit & (test_t >= t_min)
-                    w = alpha * t if use else zero
-                    F[_C0 + p] += w * cr
-                    F[_C1 + p] += w * cg
-                    F[_C2 + p] += w * cb
-                    F[_D + p] += w * z
-                    F[p] = test_t if use else t
-                    last[p] = k if use else last[p]
-                    F[_LIVE + p] = zero if stop else F[_LIVE + p]
-                    stopped += one if stop else zero
+                    adx = -half * a * dx * dx
+                    stopped += _blend(F, last, p, valid0, k, adx + cdy - bdy * dx, o, cr, cg, cb, z, alpha_max,
+                                      alpha_min, t_min, one, zero)
+                    stopped += _blend(F, last, p + np.uint64(TILE), valid1, k, adx + cdyb - bdyb * dx, o, cr, cg,
+                                      cb, z, alpha_max, alpha_min, t_min, one, zero)
                 remaining -= int(stopped)
         for y in range(y0, y_end):
             for x in range(x0, x_end):
@@ -286,9 +314,7 @@ def rasterize_forward(means2d, conics, colors, opacities, depths, offsets, pairs
     return out_color, out_depth, out_t, out_last
 
 
-# the backward's planes (see rasterize_forward), each with a padding row after the tile's 16: the backward works
-# on two rows at a time, and when a pair's last row has no partner the second is the padding, masked
-_PLANE = _N + TILE
+# the backward's planes (see rasterize_forward)
 _T, _BEHIND, _SIL, _G0, _G1, _G2, _GD = (np.uint64(j * _PLANE) for j in range(7))
 _PLANES = 7
 # the pair's sums per lane of a row, in their own array (summed once per pair: a horizontal sum per row costs
@@ -364,12 +390,7 @@ def rasterize_backward(means2d, conics, colors, opacities, depths, offsets, pair
             cr, cg, cb, z = colors[g, 0], colors[g, 1], colors[g, 2], depths[g]
             ya, yb = _row_range(v, a, b, c, limit, y0, y_end)
             for y in range(ya, yb, 2):  # two rows at a time: the lane sums are added once per two rows
-                lo, hi = _row_span(u, v, a, b, c, limit, y, x0)
-                valid0 = lo <= hi
-                valid1 = False
-                if y + 1 < yb:
-                    lo1, hi1 = _row_span(u, v, a, b, c, limit, y + 1, x0)
-                    valid1 = lo1 <= hi1
+                valid0, valid1 = _rows_reached(u, v, a, b, c, limit, y, yb, x0)
                 if not (valid0 or valid1):
                     continue
                 dy = coords[y] - v
