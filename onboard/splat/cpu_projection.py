@@ -3,7 +3,7 @@
 Same EWA formulas, clamps, dilation and radii as ``projection.project`` (the torch version stays the
 reference backend's projection and this one's test oracle). Per Gaussian everything is scalar code
 over prange: at 20k Gaussians torch spends ~10 ms on the per-op overhead of the ~60 small tensor
-operations of a forward and backward, this ~1 ms. The camera's rotation and translation are inputs, so
+operations of a forward and backward, this ~2 ms. The camera's rotation and translation are inputs, so
 the pose gradient leaves through torch (``camera_from_world`` and ``se3_exp``).
 """
 
