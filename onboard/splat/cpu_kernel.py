@@ -11,9 +11,10 @@ the ellipse where its alpha reaches 1/255 enters (exact for each opacity and ori
 tighter than the box); lists are in depth order (one global argsort; the Gaussians are read in
 index order and write their slots at their depth rank, then a counting sort into tiles).
 
-Per tile, the loop runs over its Gaussians front to back and, inside, over the rows of the tile that
-the Gaussian's alpha >= 1/255 ellipse reaches (solved per row; a row its span misses is masked), two
-rows per step. A row is 16 pixel lanes that LLVM vectorizes (two AVX2 vectors): every test is a select,
+Per tile, the loop runs over its Gaussians front to back and, inside, over the rows of the tile within
+the vertical extent of the Gaussian's alpha >= 1/255 ellipse, two rows per step (testing each row's
+span against the tile cost more than the rows it skipped). A row is 16 pixel lanes that LLVM
+vectorizes (two AVX2 vectors), the alpha test decides each pixel: every test is a select,
 not a branch, the pixel state is indexed without negative-index wrap-around (unsigned), the float32
 exponential is a polynomial (``exp_neg``; a call to expf would keep the loop scalar), and the backward
 keeps seven sums per lane and pair, added up once per pair. Same rules as ``reference.py``: the alpha
@@ -186,20 +187,6 @@ def _row_range(v, a, b, c, limit, y0, y_end):
     return max(y0, int(np.ceil(v - reach))), min(y_end, int(np.floor(v + reach)) + 1)
 
 
-@njit(cache=True, inline="always")
-def _row_span(u, v, a, b, c, limit, y, x0):
-    """Columns [lo, hi] (inclusive) of row y of the tile starting at x0 where d^T conic d <= limit
-    (widened by 1e-3 px: the alpha test inside decides at the border); lo > hi when none."""
-    dy = y - v
-    disc = (b * dy) ** 2 - a * (c * dy * dy - limit)
-    if disc < 0.0:
-        return 1, 0
-    root = np.sqrt(disc)
-    lo = int(np.ceil(u + (-b * dy - root) / a - 1e-3))
-    hi = int(np.floor(u + (-b * dy + root) / a + 1e-3))
-    return max(lo, x0), min(hi, x0 + TILE - 1)
-
-
 # a tile's per-pixel state lives in one buffer of planes of 256 pixels, so that LLVM sees one array at constant
 # offsets (separate arrays each need run-time overlap checks against the others, at every row); each plane has a
 # padding row after the tile's 16: both kernels work on two rows at a time, and when a pair's last row has no
@@ -211,20 +198,9 @@ _FORWARD_PLANES = 6
 
 
 @njit(cache=True, inline="always")
-def _rows_reached(u, v, a, b, c, limit, y, yb, x0):
-    """Whether the ellipse d^T conic d <= limit reaches the tile (columns x0..x0+15) in row y, and in row y + 1
-    (false when y + 1 is past the pair's rows, yb)."""
-    lo, hi = _row_span(u, v, a, b, c, limit, y, x0)
-    if y + 1 >= yb:
-        return lo <= hi, False
-    lo1, hi1 = _row_span(u, v, a, b, c, limit, y + 1, x0)
-    return lo <= hi, lo1 <= hi1
-
-
-@njit(cache=True, inline="always")
 def _blend(F, last, p, valid, k, power, o, cr, cg, cb, z, alpha_max, alpha_min, t_min, one, zero):
-    """Blend pair ``k`` into pixel ``p`` of the forward's tile buffer ``F`` (``valid``: the row is one the pair
-    reaches) -> 1 when the pixel saturates here (it stops before this Gaussian), else 0."""
+    """Blend pair ``k`` into pixel ``p`` of the forward's tile buffer ``F`` (``valid``: false in the padding row)
+    -> 1 when the pixel saturates here (it stops before this Gaussian), else 0."""
     alpha = min(alpha_max, o * exp_neg(power))
     t = F[p]
     test_t = t * (one - alpha)
@@ -246,8 +222,7 @@ def _blend(F, last, p, valid, k, power, o, cr, cg, cb, z, alpha_max, alpha_min, 
 def rasterize_forward(means2d, conics, colors, opacities, depths, offsets, pairs, width, height, background):
     """-> color (H, W, 3), depth (H, W), final transmittance (H, W), last contributing pair (H, W) int32
     (-1: none). Each Gaussian visits the rows of its alpha >= 1/255 ellipse, two per step (``_blend`` per
-    pixel); a row is 16 vectorized lanes (every test a select, no branch), masked when its span misses the
-    tile."""
+    pixel); a row is 16 vectorized lanes (every test a select, no branch)."""
     dtype = means2d.dtype
     tiles_x = (width + TILE - 1) // TILE
     n_tiles = offsets.shape[0] - 1
@@ -281,9 +256,7 @@ def rasterize_forward(means2d, conics, colors, opacities, depths, offsets, pairs
             cr, cg, cb, z = colors[g, 0], colors[g, 1], colors[g, 2], depths[g]
             ya, yb = _row_range(v, a, b, c, limit, y0, y_end)
             for y in range(ya, yb, 2):  # two rows at a time
-                valid0, valid1 = _rows_reached(u, v, a, b, c, limit, y, yb, x0)
-                if not (valid0 or valid1):
-                    continue
+                valid1 = y + 1 < yb  # else the second row is the padding, masked
                 dy = coords[y] - v
                 cdy = -half * c * dy * dy
                 bdy = b * dy
@@ -296,7 +269,7 @@ def rasterize_forward(means2d, conics, colors, opacities, depths, offsets, pairs
                     p = np.uint64(row + i)  # unsigned: no negative-index wrap, so LLVM vectorizes
                     dx = xs[i] - u
                     adx = -half * a * dx * dx
-                    stopped += _blend(F, last, p, valid0, k, adx + cdy - bdy * dx, o, cr, cg, cb, z, alpha_max,
+                    stopped += _blend(F, last, p, True, k, adx + cdy - bdy * dx, o, cr, cg, cb, z, alpha_max,
                                       alpha_min, t_min, one, zero)
                     stopped += _blend(F, last, p + np.uint64(TILE), valid1, k, adx + cdyb - bdyb * dx, o, cr, cg,
                                       cb, z, alpha_max, alpha_min, t_min, one, zero)
@@ -327,8 +300,8 @@ _LANE_SUMS = 7
 
 @njit(cache=True, inline="always")
 def _undo(B, lastp, p, valid, k, power, o, cr, cg, cb, z, alpha_max, alpha_min, one, zero):
-    """Undo pair ``k`` at pixel ``p`` of the backward's tile buffer ``B`` (back to front; ``valid``: the row is one
-    the pair reaches) -> its weight times the color and depth gradients (4), dalpha G, dalpha o G (dpower)."""
+    """Undo pair ``k`` at pixel ``p`` of the backward's tile buffer ``B`` (back to front; ``valid``: false in the
+    padding row) -> its weight times the color and depth gradients (4), dalpha G, dalpha o G (dpower)."""
     G = exp_neg(power)
     raw = o * G
     alpha = min(alpha_max, raw)
@@ -390,9 +363,7 @@ def rasterize_backward(means2d, conics, colors, opacities, depths, offsets, pair
             cr, cg, cb, z = colors[g, 0], colors[g, 1], colors[g, 2], depths[g]
             ya, yb = _row_range(v, a, b, c, limit, y0, y_end)
             for y in range(ya, yb, 2):  # two rows at a time: the lane sums are added once per two rows
-                valid0, valid1 = _rows_reached(u, v, a, b, c, limit, y, yb, x0)
-                if not (valid0 or valid1):
-                    continue
+                valid1 = y + 1 < yb  # else the second row is the padding, masked
                 dy = coords[y] - v
                 dy2 = dy * dy
                 cdy = -half * c * dy2
@@ -407,7 +378,7 @@ def rasterize_backward(means2d, conics, colors, opacities, depths, offsets, pair
                     q = p + np.uint64(TILE)  # the next row (the padding row when the pair has none)
                     lane = np.uint64(i)
                     dx = xs[i] - u
-                    r0, r1, r2, rd, ro, rp = _undo(B, lastp, p, valid0, k, -half * a * dx * dx + cdy - bdy * dx, o, cr,
+                    r0, r1, r2, rd, ro, rp = _undo(B, lastp, p, True, k, -half * a * dx * dx + cdy - bdy * dx, o, cr,
                                                    cg, cb, z, alpha_max, alpha_min, one, zero)
                     s0, s1, s2, sd, so, sp = _undo(B, lastp, q, valid1, k, -half * a * dx * dx + cdyb - bdyb * dx, o,
                                                    cr, cg, cb, z, alpha_max, alpha_min, one, zero)
