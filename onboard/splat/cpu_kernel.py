@@ -329,7 +329,7 @@ def rasterize_backward(means2d, conics, colors, opacities, depths, offsets, pair
     tiles_x = (width + TILE - 1) // TILE
     n_tiles = offsets.shape[0] - 1
     out = np.zeros((pairs.shape[0], PAIR_GRADS), dtype)
-    half, alpha_max, alpha_min, t_min, one = _constants(means2d)
+    half, alpha_max, alpha_min, _, one = _constants(means2d)  # the backward needs no T_MIN: last[] has it
     zero = one - one
     coords = np.arange(max(width, height) + TILE).astype(dtype)
     for tile in prange(n_tiles):
