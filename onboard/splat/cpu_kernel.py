@@ -378,10 +378,11 @@ def rasterize_backward(means2d, conics, colors, opacities, depths, offsets, pair
                     q = p + np.uint64(TILE)  # the next row (the padding row when the pair has none)
                     lane = np.uint64(i)
                     dx = xs[i] - u
-                    r0, r1, r2, rd, ro, rp = _undo(B, lastp, p, True, k, -half * a * dx * dx + cdy - bdy * dx, o, cr,
-                                                   cg, cb, z, alpha_max, alpha_min, one, zero)
-                    s0, s1, s2, sd, so, sp = _undo(B, lastp, q, valid1, k, -half * a * dx * dx + cdyb - bdyb * dx, o,
-                                                   cr, cg, cb, z, alpha_max, alpha_min, one, zero)
+                    adx = -half * a * dx * dx
+                    r0, r1, r2, rd, ro, rp = _undo(B, lastp, p, True, k, adx + cdy - bdy * dx, o, cr, cg, cb, z,
+                                                   alpha_max, alpha_min, one, zero)
+                    s0, s1, s2, sd, so, sp = _undo(B, lastp, q, valid1, k, adx + cdyb - bdyb * dx, o, cr, cg, cb, z,
+                                                   alpha_max, alpha_min, one, zero)
                     acc[_DR + lane] += r0 + s0
                     acc[_DG + lane] += r1 + s1
                     acc[_DBL + lane] += r2 + s2

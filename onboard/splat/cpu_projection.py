@@ -14,7 +14,7 @@ import torch
 from numba import njit, prange
 
 from .gaussians import GaussianMap
-from .projection import DILATION_PX2, NEAR_M, Projected, camera_from_world
+from .projection import DILATION_PX2, NEAR_M, Projected, camera_from_world, view_clamp
 
 
 @njit(cache=True)
@@ -58,8 +58,9 @@ def _screen_rows(w0, w1, R, s):
 
 @njit(parallel=True, cache=True)
 def project_forward(means, scales, rotations, opacities, R_cw, t_cw, fx, fy, cx, cy, width, height, lims):
-    """(N, 3) world means, (N, 3) scales, (N, 4) unit quaternions, (N,) opacities, camera-from-world R (3, 3), t (3,)
-    -> means2d (N, 2) px, conics (N, 3), depths (N,) camera z, radii (N,) int32 (0: not drawn)."""
+    """(N, 3) world means, (N, 3) scales, (N, 4) unit quaternions, (N,) opacities, camera-from-world R (3, 3), t (3,),
+    lims = ``projection.view_clamp`` -> means2d (N, 2) px, conics (N, 3), depths (N,) camera z, radii (N,) int32
+    (0: not drawn)."""
     n = means.shape[0]
     dtype = means.dtype
     means2d = np.zeros((n, 2), dtype)
@@ -208,10 +209,7 @@ def project_cpu(gaussians: GaussianMap, fx: float, fy: float, cx: float, cy: flo
     """``projection.project`` in numba: the same outputs and gradients (to the map and to ``pose_delta``)."""
     dtype = gaussians.means.dtype
     T_cw = camera_from_world(T_world_cam.to(dtype), pose_delta)
-    # the view-direction clamp of projection.project: x/z and y/z within 1.3x the half field of view
-    lim_x, lim_y = 1.3 * 0.5 * width / fx, 1.3 * 0.5 * height / fy
-    lims = np.array([-lim_x - cx / fx + 0.5 * width / fx, lim_x + 0.5 * width / fx - cx / fx,
-                     -lim_y - cy / fy + 0.5 * height / fy, lim_y + 0.5 * height / fy - cy / fy])
+    lims = np.array(view_clamp(fx, fy, cx, cy, width, height))
     means2d, conics, depths, radii = _ProjectCPU.apply(
         gaussians.means, gaussians.scales, gaussians.rotations, T_cw[:3, :3], T_cw[:3, 3], gaussians.opacities,
         (float(fx), float(fy), float(cx), float(cy), int(width), int(height)), lims)

@@ -75,6 +75,15 @@ def camera_from_world(T_world_cam: torch.Tensor, pose_delta: Optional[torch.Tens
     return torch.cat([top, torch.tensor([[0.0, 0, 0, 1]], dtype=T.dtype)], dim=0)
 
 
+def view_clamp(fx: float, fy: float, cx: float, cy: float, width: int,
+               height: int) -> tuple[float, float, float, float]:
+    """Bounds (x_lo, x_hi, y_lo, y_hi) of the view directions x/z, y/z that the EWA Jacobian is taken at: 1.3x the
+    half field of view around the image centre (as 3DGS), so that Gaussians far off-screen stay well-conditioned."""
+    lim_x, lim_y = 1.3 * 0.5 * width / fx, 1.3 * 0.5 * height / fy
+    return (-lim_x - cx / fx + 0.5 * width / fx, lim_x + 0.5 * width / fx - cx / fx,
+            -lim_y - cy / fy + 0.5 * height / fy, lim_y + 0.5 * height / fy - cy / fy)
+
+
 def project(gaussians: GaussianMap, fx: float, fy: float, cx: float, cy: float, width: int, height: int,
             T_world_cam: torch.Tensor, pose_delta: Optional[torch.Tensor] = None) -> Projected:
     """Project every Gaussian into the camera (OpenCV axes) of ``T_world_cam @ exp(pose_delta)``.
@@ -88,10 +97,9 @@ def project(gaussians: GaussianMap, fx: float, fy: float, cx: float, cy: float, 
     z = p[:, 2]
     in_front = z > NEAR_M
     z_safe = torch.where(in_front, z, torch.ones_like(z))
-    lim_x = 1.3 * 0.5 * width / fx
-    lim_y = 1.3 * 0.5 * height / fy
-    tx = (p[:, 0] / z_safe).clamp(-lim_x - cx / fx + 0.5 * width / fx, lim_x + 0.5 * width / fx - cx / fx) * z_safe
-    ty = (p[:, 1] / z_safe).clamp(-lim_y - cy / fy + 0.5 * height / fy, lim_y + 0.5 * height / fy - cy / fy) * z_safe
+    x_lo, x_hi, y_lo, y_hi = view_clamp(fx, fy, cx, cy, width, height)
+    tx = (p[:, 0] / z_safe).clamp(x_lo, x_hi) * z_safe
+    ty = (p[:, 1] / z_safe).clamp(y_lo, y_hi) * z_safe
     # W = J R_cw, the Jacobian of the pinhole (rows fx/z (1, 0, -tx/z), fy/z (0, 1, -ty/z)) times the rotation,
     # written out row by row: J is mostly zeros and (N, 2, 3) batched products are slow on CPU
     inv_z = 1.0 / z_safe
