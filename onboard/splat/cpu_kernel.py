@@ -8,7 +8,7 @@ Gaussian into that (tile, Gaussian) pair's own slot, summed per Gaussian afterwa
 
 Binning: 16x16 tiles; a Gaussian is listed in every tile of its box (``radii``) that
 the ellipse where its alpha reaches 1/255 enters (exact for each opacity and orientation, and
-tighter than the box); lists are in depth order (one global argsort; the Gaussians are read in
+tighter than the box: per row of tiles, the ellipse's x extent over the band of rows); lists are in depth order (one global argsort; the Gaussians are read in
 index order and write their slots at their depth rank, then a counting sort into tiles).
 
 Per tile, the loop runs over its Gaussians front to back and, inside, over the rows of the tile within
@@ -87,23 +87,21 @@ def order_ties_by_index(order, ranked):
         i = j
 
 
-@njit(cache=True)
-def _tile_touches(u, v, a, b, c, inv_a, inv_c, limit, x0, y0):
-    """Whether the tile's pixel rectangle [x0, x0+15] x [y0, y0+15] reaches the ellipse d^T conic d <= limit
-    (where the Gaussian's alpha is at least 1/255: limit = 2 ln(255 o)), minimised exactly over the rectangle
-    (center inside, else the best point of each edge: a 1-D quadratic, clamped); inv_a, inv_c = 1 / a, 1 / c."""
-    lo_x, hi_x = x0 - u, x0 + TILE - 1.0 - u
-    lo_y, hi_y = y0 - v, y0 + TILE - 1.0 - v
-    if lo_x <= 0.0 <= hi_x and lo_y <= 0.0 <= hi_y:
-        return True
-    best = np.inf
-    for dx in (lo_x, hi_x):  # vertical edges: minimise over dy
-        dy = min(max(-b * dx * inv_c, lo_y), hi_y)
-        best = min(best, a * dx * dx + 2.0 * b * dx * dy + c * dy * dy)
-    for dy in (lo_y, hi_y):  # horizontal edges: minimise over dx
-        dx = min(max(-b * dy * inv_a, lo_x), hi_x)
-        best = min(best, a * dx * dx + 2.0 * b * dx * dy + c * dy * dy)
-    return best <= limit
+@njit(cache=True, inline="always")
+def _band_span(u, v, a, b, c, limit, y0):
+    """Pixel x range [xl, xr] of the ellipse d^T conic d <= limit (where the Gaussian's alpha is at least 1/255:
+    limit = 2 ln(255 o)) within the rows y0 .. y0 + 15 (empty: xl > xr). Exact: the ellipse's x extent over the
+    band of rows is at the band's edge or at the ellipse's leftmost / rightmost point, whichever lies in the band."""
+    det = a * c - b * b
+    reach = np.sqrt(limit * a / det)  # the ellipse's vertical half-extent
+    d0, d1 = max(y0 - v, -reach), min(y0 + TILE - 1.0 - v, reach)
+    if d0 > d1:
+        return np.inf, -np.inf
+    dy_left = b * np.sqrt(limit / (c * det))  # dy of the leftmost point (the rightmost's is -dy_left)
+    dl, dr = min(max(dy_left, d0), d1), min(max(-dy_left, d0), d1)
+    xl = (-b * dl - np.sqrt(max(limit * a - det * dl * dl, 0.0))) / a
+    xr = (-b * dr + np.sqrt(max(limit * a - det * dr * dr, 0.0))) / a
+    return u + xl, u + xr
 
 
 @njit(cache=True)
@@ -113,10 +111,10 @@ def _tile_range(u, v, r, tiles_x, tiles_y):
 
 
 @njit(parallel=True, cache=True)
-def bin_gaussians(means2d, conics, opacities, radii, order, width, height):
+def bin_gaussians(means2d, conics, opacities, radii, order, width, height, parts):
     """Tile lists: (offsets (T + 1,) int64, gaussian index per pair (P,) int32), tiles row-major, each list
     in ``order`` (depth order). Parallel over Gaussians: each gets a slot per tile of its box (prefix sums),
-    fills the tiles its ellipse touches, then a stable counting sort of the pairs by tile."""
+    fills the tiles its ellipse touches, then a stable counting sort of the pairs by tile, in parallel parts."""
     tiles_x = (width + TILE - 1) // TILE
     tiles_y = (height + TILE - 1) // TILE
     n_tiles = tiles_x * tiles_y
@@ -141,26 +139,39 @@ def bin_gaussians(means2d, conics, opacities, radii, order, width, height):
         u, v = means2d[g, 0], means2d[g, 1]
         limit = 2.0 * np.log(255.0 * opacities[g]) + 1e-6
         a, b, c = conics[g, 0], conics[g, 1], conics[g, 2]
-        inv_a, inv_c = 1.0 / a, 1.0 / c
         tx0, tx1, ty0, ty1 = _tile_range(u, v, radii[g], tiles_x, tiles_y)
-        for ty in range(ty0, ty1):
-            for tx in range(tx0, tx1):
-                if _tile_touches(u, v, a, b, c, inv_a, inv_c, limit, tx * TILE, ty * TILE):
-                    pair_tile[j] = ty * tiles_x + tx
-                    pair_gauss[j] = g
-                    j += 1
-    per_tile = np.zeros(n_tiles + 1, np.int64)
-    for i in range(pair_tile.shape[0]):
-        if pair_tile[i] >= 0:
-            per_tile[pair_tile[i] + 1] += 1
-    offsets = np.cumsum(per_tile)
-    fill = offsets[:-1].copy()
-    pairs = np.empty(offsets[-1], np.int32)
-    for i in range(pair_tile.shape[0]):  # stable: pairs stay in depth order within a tile
-        t = pair_tile[i]
-        if t >= 0:
-            pairs[fill[t]] = pair_gauss[i]
-            fill[t] += 1
+        for ty in range(ty0, ty1):  # per row of tiles, the columns whose pixels [x0, x0 + 15] meet the span
+            xl, xr = _band_span(u, v, a, b, c, limit, ty * TILE)
+            if xl > xr:
+                continue
+            for tx in range(max(tx0, int(np.ceil((xl - (TILE - 1)) / TILE))), min(tx1, int(np.floor(xr / TILE)) + 1)):
+                pair_tile[j] = ty * tiles_x + tx
+                pair_gauss[j] = g
+                j += 1
+    # stable counting sort by tile (pairs stay in depth order within a tile), in ``parts`` parts (the threads): part
+    # p counts its share of the slots per tile, and its pairs of a tile follow those of the parts before it
+    n_slots = pair_tile.shape[0]
+    fill = np.zeros((parts, n_tiles), np.int64)
+    for part in prange(parts):
+        for i in range(part * n_slots // parts, (part + 1) * n_slots // parts):
+            if pair_tile[i] >= 0:
+                fill[part, pair_tile[i]] += 1
+    offsets = np.empty(n_tiles + 1, np.int64)
+    total = 0
+    for t in range(n_tiles):
+        offsets[t] = total
+        for part in range(parts):
+            count = fill[part, t]
+            fill[part, t] = total
+            total += count
+    offsets[n_tiles] = total
+    pairs = np.empty(total, np.int32)
+    for part in prange(parts):
+        for i in range(part * n_slots // parts, (part + 1) * n_slots // parts):
+            t = pair_tile[i]
+            if t >= 0:
+                pairs[fill[part, t]] = pair_gauss[i]
+                fill[part, t] += 1
     return offsets, pairs
 
 

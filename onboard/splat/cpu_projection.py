@@ -18,9 +18,17 @@ from .projection import DILATION_PX2, NEAR_M, Projected, camera_from_world, view
 
 
 @njit(cache=True)
+def _unit(q):
+    """Quaternion (w, x, y, z), any norm -> (w, x, y, z) / |q| and 1 / |q| (|q| at least 1e-12, as in
+    ``GaussianMap.rotations``)."""
+    inv_norm = 1.0 / max(np.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]), 1e-12)
+    return (q[0] * inv_norm, q[1] * inv_norm, q[2] * inv_norm, q[3] * inv_norm), inv_norm
+
+
+@njit(cache=True)
 def _rotmat(q):
     """Unit quaternion (w, x, y, z) -> the 9 entries of R, row-major."""
-    w, x, y, z = q[0], q[1], q[2], q[3]
+    w, x, y, z = q
     return (1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
             2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
             2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y))
@@ -57,8 +65,8 @@ def _screen_rows(w0, w1, R, s):
 
 
 @njit(parallel=True, cache=True)
-def project_forward(means, scales, rotations, opacities, R_cw, t_cw, fx, fy, cx, cy, width, height, lims):
-    """(N, 3) world means, (N, 3) scales, (N, 4) unit quaternions, (N,) opacities, camera-from-world R (3, 3), t (3,),
+def project_forward(means, scales, quats, opacities, R_cw, t_cw, fx, fy, cx, cy, width, height, lims):
+    """(N, 3) world means, (N, 3) scales, (N, 4) quaternions (normalised here), (N,) opacities, camera-from-world R (3, 3), t (3,),
     lims = ``projection.view_clamp`` -> means2d (N, 2) px, conics (N, 3), depths (N,) camera z, radii (N,) int32
     (0: not drawn)."""
     n = means.shape[0]
@@ -73,7 +81,7 @@ def project_forward(means, scales, rotations, opacities, R_cw, t_cw, fx, fy, cx,
         in_front = z > NEAR_M
         z_safe = z if in_front else 1.0
         w0, w1 = _jacobian_rows(px, py, z_safe, R_cw, fx, fy, lims)[:2]
-        m0, m1 = _screen_rows(w0, w1, _rotmat(rotations[g]), scales[g])[:2]
+        m0, m1 = _screen_rows(w0, w1, _rotmat(_unit(quats[g])[0]), scales[g])[:2]
         a = m0[0] * m0[0] + m0[1] * m0[1] + m0[2] * m0[2] + DILATION_PX2
         b = m0[0] * m1[0] + m0[1] * m1[1] + m0[2] * m1[2]
         c = m1[0] * m1[0] + m1[1] * m1[1] + m1[2] * m1[2] + DILATION_PX2
@@ -94,9 +102,9 @@ def project_forward(means, scales, rotations, opacities, R_cw, t_cw, fx, fy, cx,
 
 
 @njit(parallel=True, cache=True)
-def project_backward(means, scales, rotations, R_cw, t_cw, fx, fy, lims, radii, g_means2d, g_conics, g_depths):
+def project_backward(means, scales, quats, R_cw, t_cw, fx, fy, lims, radii, g_means2d, g_conics, g_depths):
     """Gradients of the drawn Gaussians (radii > 0; the others get none from the rasterizer) -> means (N, 3),
-    scales (N, 3), rotations (N, 4), and the camera's in parts to be summed (C, 12): R_cw row-major, t_cw."""
+    scales (N, 3), quats (N, 4) (through the normalisation), and the camera's in parts to be summed (C, 12): R_cw row-major, t_cw."""
     n = means.shape[0]
     dtype = means.dtype
     gm = np.zeros((n, 3), dtype)
@@ -113,7 +121,8 @@ def project_backward(means, scales, rotations, R_cw, t_cw, fx, fy, lims, radii, 
             z_safe = z  # drawn: in front
             inv_z = 1.0 / z_safe
             w0, w1, xr, yr, x_free, y_free = _jacobian_rows(px, py, z_safe, R_cw, fx, fy, lims)
-            s, q = scales[g], rotations[g]
+            s = scales[g]
+            q, inv_norm = _unit(quats[g])
             R = _rotmat(q)
             m0, m1, d0, d1 = _screen_rows(w0, w1, R, s)
             a = m0[0] * m0[0] + m0[1] * m0[1] + m0[2] * m0[2] + DILATION_PX2
@@ -142,14 +151,18 @@ def project_backward(means, scales, rotations, R_cw, t_cw, fx, fy, lims, radii, 
             gR = (t0[0] * w0[0] + t1[0] * w1[0], t0[1] * w0[0] + t1[1] * w1[0], t0[2] * w0[0] + t1[2] * w1[0],
                   t0[0] * w0[1] + t1[0] * w1[1], t0[1] * w0[1] + t1[1] * w1[1], t0[2] * w0[1] + t1[2] * w1[1],
                   t0[0] * w0[2] + t1[0] * w1[2], t0[1] * w0[2] + t1[1] * w1[2], t0[2] * w0[2] + t1[2] * w1[2])
-            w, x, y, zq = q[0], q[1], q[2], q[3]
-            gq[g, 0] = 2 * (-zq * gR[1] + y * gR[2] + zq * gR[3] - x * gR[5] - y * gR[6] + x * gR[7])
-            gq[g, 1] = 2 * (y * gR[1] + zq * gR[2] + y * gR[3] - 2 * x * gR[4] - w * gR[5] + zq * gR[6] + w * gR[7]
-                            - 2 * x * gR[8])
-            gq[g, 2] = 2 * (-2 * y * gR[0] + x * gR[1] + w * gR[2] + x * gR[3] + zq * gR[5] - w * gR[6] + zq * gR[7]
-                            - 2 * y * gR[8])
-            gq[g, 3] = 2 * (-2 * zq * gR[0] - w * gR[1] + x * gR[2] + w * gR[3] - 2 * zq * gR[4] + y * gR[5]
-                            + x * gR[6] + y * gR[7])
+            w, x, y, zq = q
+            gw = 2 * (-zq * gR[1] + y * gR[2] + zq * gR[3] - x * gR[5] - y * gR[6] + x * gR[7])
+            gx = 2 * (y * gR[1] + zq * gR[2] + y * gR[3] - 2 * x * gR[4] - w * gR[5] + zq * gR[6] + w * gR[7]
+                      - 2 * x * gR[8])
+            gy = 2 * (-2 * y * gR[0] + x * gR[1] + w * gR[2] + x * gR[3] + zq * gR[5] - w * gR[6] + zq * gR[7]
+                      - 2 * y * gR[8])
+            gz = 2 * (-2 * zq * gR[0] - w * gR[1] + x * gR[2] + w * gR[3] - 2 * zq * gR[4] + y * gR[5]
+                      + x * gR[6] + y * gR[7])
+            # through q / |q|: (g - q (q . g)) / |q|, q the unit quaternion
+            radial = w * gw + x * gx + y * gy + zq * gz
+            gq[g, 0], gq[g, 1] = (gw - w * radial) * inv_norm, (gx - x * radial) * inv_norm
+            gq[g, 2], gq[g, 3] = (gy - y * radial) * inv_norm, (gz - zq * radial) * inv_norm
             # w0 = fx inv_z (R_cw[0] - xr R_cw[2]), w1 = fy inv_z (R_cw[1] - yr R_cw[2])
             g_inv_z = 0.0
             g_xr = 0.0
@@ -180,11 +193,11 @@ def project_backward(means, scales, rotations, R_cw, t_cw, fx, fy, lims, radii, 
 
 
 class _ProjectCPU(torch.autograd.Function):
-    """``project_forward`` / ``project_backward`` as an autograd function of means, scales, rotations, R_cw, t_cw."""
+    """``project_forward`` / ``project_backward`` as an autograd function of means, scales, quats, R_cw, t_cw."""
 
     @staticmethod
-    def forward(ctx, means, scales, rotations, R_cw, t_cw, opacities, intrinsics, lims):
-        arrays = [t.detach().contiguous().numpy() for t in (means, scales, rotations, R_cw, t_cw)]
+    def forward(ctx, means, scales, quats, R_cw, t_cw, opacities, intrinsics, lims):
+        arrays = [t.detach().contiguous().numpy() for t in (means, scales, quats, R_cw, t_cw)]
         fx, fy, cx, cy, width, height = intrinsics
         means2d, conics, depths, radii = project_forward(*arrays[:3], opacities.detach().contiguous().numpy(),
                                                          *arrays[3:], fx, fy, cx, cy, width, height, lims)
@@ -210,7 +223,10 @@ def project_cpu(gaussians: GaussianMap, fx: float, fy: float, cx: float, cy: flo
     dtype = gaussians.means.dtype
     T_cw = camera_from_world(T_world_cam.to(dtype), pose_delta)
     lims = np.array(view_clamp(fx, fy, cx, cy, width, height))
+    # the kernels normalise the quaternions themselves (as gsplat's do): in torch, q / |q| and its backward took
+    # ~6 ms at 200k Gaussians; an isotropic map's rotation is the identity (``GaussianMap.rotations``)
+    quats = gaussians.rotations if gaussians.isotropic else gaussians.quats
     means2d, conics, depths, radii = _ProjectCPU.apply(
-        gaussians.means, gaussians.scales, gaussians.rotations, T_cw[:3, :3], T_cw[:3, 3], gaussians.opacities,
+        gaussians.means, gaussians.scales, quats, T_cw[:3, :3], T_cw[:3, 3], gaussians.opacities,
         (float(fx), float(fy), float(cx), float(cy), int(width), int(height)), lims)
     return Projected(means2d, conics, depths, radii, radii > 0)
