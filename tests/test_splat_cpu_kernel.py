@@ -2,7 +2,7 @@
 import numba
 import numpy as np
 
-from onboard.splat.cpu_kernel import TILE, bin_gaussians, exp_neg
+from onboard.splat.cpu_kernel import TILE, alpha_limits, bin_gaussians, exp_neg
 
 
 @numba.njit(fastmath=True)
@@ -50,8 +50,9 @@ def test_binning_lists_exactly_the_tiles_the_alpha_ellipse_enters_in_depth_order
     width, height, n = 70, 53, 300  # partial tiles at the right and bottom
     means2d, conics, opacities, radii, depths = _random_screen_gaussians(n, width, height, seed=3)
     order = np.argsort(depths, kind="stable")
-    offsets, pairs = bin_gaussians(means2d, conics, opacities, radii, order, width, height, 2)
-    offsets1, pairs1 = bin_gaussians(means2d, conics, opacities, radii, order, width, height, 1)
+    limits = alpha_limits(opacities)
+    offsets, pairs = bin_gaussians(means2d, conics, limits, radii, order, width, height, 2)
+    offsets1, pairs1 = bin_gaussians(means2d, conics, limits, radii, order, width, height, 1)
     np.testing.assert_array_equal(offsets, offsets1)
     np.testing.assert_array_equal(pairs, pairs1)
     tiles_x = (width + TILE - 1) // TILE

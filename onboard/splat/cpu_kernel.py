@@ -87,10 +87,17 @@ def order_ties_by_index(order, ranked):
         i = j
 
 
+def alpha_limits(opacities: np.ndarray) -> np.ndarray:
+    """(N,) opacities -> (N,) 2 ln(255 o), in their dtype: alpha = o exp(-d^T conic d / 2) reaches 1/255 where
+    d^T conic d <= limit (0 where o <= 1/255: such a Gaussian is never drawn). Taken once per render for the kernels
+    (a scalar log per pair cost ~5 ms at 200k Gaussians)."""
+    return (2 * np.log(np.maximum(255 * opacities, 1))).astype(opacities.dtype, copy=False)
+
+
 @njit(cache=True, inline="always")
 def _band_span(u, v, a, b, c, limit, y0):
     """Pixel x range [xl, xr] of the ellipse d^T conic d <= limit (where the Gaussian's alpha is at least 1/255:
-    limit = 2 ln(255 o)) within the rows y0 .. y0 + 15 (empty: xl > xr). Exact: the ellipse's x extent over the
+    ``alpha_limits``) within the rows y0 .. y0 + 15 (empty: xl > xr). Exact: the ellipse's x extent over the
     band of rows is at the band's edge or at the ellipse's leftmost / rightmost point, whichever lies in the band."""
     det = a * c - b * b
     reach = np.sqrt(limit * a / det)  # the ellipse's vertical half-extent
@@ -111,7 +118,7 @@ def _tile_range(u, v, r, tiles_x, tiles_y):
 
 
 @njit(parallel=True, cache=True)
-def bin_gaussians(means2d, conics, opacities, radii, order, width, height, parts):
+def bin_gaussians(means2d, conics, limits, radii, order, width, height, parts):
     """Tile lists: (offsets (T + 1,) int64, gaussian index per pair (P,) int32), tiles row-major, each list
     in ``order`` (depth order). Parallel over Gaussians: each gets a slot per tile of its box (prefix sums),
     fills the tiles its ellipse touches, then a stable counting sort of the pairs by tile, in parallel parts."""
@@ -126,7 +133,7 @@ def bin_gaussians(means2d, conics, opacities, radii, order, width, height, parts
         rank[order[k]] = k
     box = np.zeros(n + 1, np.int64)
     for g in prange(n):
-        if radii[g] > 0 and opacities[g] * 255.0 > 1.0:
+        if radii[g] > 0 and limits[g] > 0:
             tx0, tx1, ty0, ty1 = _tile_range(means2d[g, 0], means2d[g, 1], radii[g], tiles_x, tiles_y)
             box[rank[g] + 1] = max(0, tx1 - tx0) * max(0, ty1 - ty0)
     starts = np.cumsum(box)
@@ -137,7 +144,7 @@ def bin_gaussians(means2d, conics, opacities, radii, order, width, height, parts
         if starts[rank[g] + 1] == j:
             continue
         u, v = means2d[g, 0], means2d[g, 1]
-        limit = 2.0 * np.log(255.0 * opacities[g]) + 1e-6
+        limit = limits[g] + 1e-6
         a, b, c = conics[g, 0], conics[g, 1], conics[g, 2]
         tx0, tx1, ty0, ty1 = _tile_range(u, v, radii[g], tiles_x, tiles_y)
         for ty in range(ty0, ty1):  # per row of tiles, the columns whose pixels [x0, x0 + 15] meet the span
@@ -230,7 +237,7 @@ def _blend(F, last, p, valid, k, power, o, cr, cg, cb, z, alpha_max, alpha_min, 
 
 
 @njit(parallel=True, cache=True, fastmath=True)
-def rasterize_forward(means2d, conics, colors, opacities, depths, offsets, pairs, width, height, background):
+def rasterize_forward(means2d, conics, colors, opacities, depths, limits, offsets, pairs, width, height, background):
     """-> color (H, W, 3), depth (H, W), final transmittance (H, W), last contributing pair (H, W) int32
     (-1: none). Each Gaussian visits the rows of its alpha >= 1/255 ellipse, two per step (``_blend`` per
     pixel); a row is 16 vectorized lanes (every test a select, no branch)."""
@@ -263,7 +270,7 @@ def rasterize_forward(means2d, conics, colors, opacities, depths, offsets, pairs
             u, v = means2d[g, 0], means2d[g, 1]
             a, b, c = conics[g, 0], conics[g, 1], conics[g, 2]
             o = opacities[g]
-            limit = 2.0 * np.log(255.0 * o)
+            limit = limits[g]
             cr, cg, cb, z = colors[g, 0], colors[g, 1], colors[g, 2], depths[g]
             ya, yb = _row_range(v, a, b, c, limit, y0, y_end)
             for y in range(ya, yb, 2):  # two rows at a time
@@ -331,8 +338,8 @@ def _undo(B, lastp, p, valid, k, power, o, cr, cg, cb, z, alpha_max, alpha_min, 
 
 
 @njit(parallel=True, cache=True, fastmath=True, error_model="numpy")  # numpy: 1 / x without a branch
-def rasterize_backward(means2d, conics, colors, opacities, depths, offsets, pairs, width, height, background,
-                       final_t, last, grad_color, grad_depth, grad_silhouette):
+def rasterize_backward(means2d, conics, colors, opacities, depths, limits, offsets, pairs, width, height,
+                       background, final_t, last, grad_color, grad_depth, grad_silhouette):
     """Gradient of each (tile, Gaussian) pair -> (P, 10): du, dv, da, db, dc, dcolor (3), dopacity, ddepth.
     Back to front over the rows each Gaussian reached in the forward, 16 lanes a row as in the forward, two rows
     per step (``_undo`` per pixel)."""
@@ -370,7 +377,7 @@ def rasterize_backward(means2d, conics, colors, opacities, depths, offsets, pair
             u, v = means2d[g, 0], means2d[g, 1]
             a, b, c = conics[g, 0], conics[g, 1], conics[g, 2]
             o = opacities[g]
-            limit = 2.0 * np.log(255.0 * o)
+            limit = limits[g]
             cr, cg, cb, z = colors[g, 0], colors[g, 1], colors[g, 2], depths[g]
             ya, yb = _row_range(v, a, b, c, limit, y0, y_end)
             for y in range(ya, yb, 2):  # two rows at a time: the lane sums are added once per two rows

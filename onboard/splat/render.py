@@ -59,7 +59,8 @@ class _RasterizeCPU(torch.autograd.Function):
         arrays = [t.detach().contiguous().numpy() for t in (means2d, conics, colors, opacities, depths)]
         radii_np = radii.numpy()
         order = depth_order(arrays[4])
-        offsets, pairs = cpu_kernel.bin_gaussians(arrays[0], arrays[1], arrays[3], radii_np, order, width, height,
+        arrays.append(cpu_kernel.alpha_limits(arrays[3]))
+        offsets, pairs = cpu_kernel.bin_gaussians(arrays[0], arrays[1], arrays[5], radii_np, order, width, height,
                                                   numba.get_num_threads())
         bg = background.detach().numpy().astype(arrays[0].dtype)
         color, depth, final_t, last = cpu_kernel.rasterize_forward(*arrays, offsets, pairs, width, height, bg)

@@ -90,7 +90,8 @@ def main(argv: list[str] | None = None) -> None:
 
             pr = project(gm, cam.fx, cam.fy, cam.cx, cam.cy, w, h, torch.eye(4))
             order = np.argsort(pr.depths.numpy(), kind="stable")
-            _, pairs = cpu_kernel.bin_gaussians(pr.means2d.numpy(), pr.conics.numpy(), gm.opacities.numpy(),
+            _, pairs = cpu_kernel.bin_gaussians(pr.means2d.numpy(), pr.conics.numpy(),
+                                                cpu_kernel.alpha_limits(gm.opacities.numpy()),
                                                 pr.radii.numpy(), order, w, h, 2)
         # per-pair gradient slots + pair list + per-pixel state of forward/backward
         workspace_mb = (pairs.size * (cpu_kernel.PAIR_GRADS * 4 + 4) + w * h * (3 * 4 + 4 + 4 + 4)) / 1e6
