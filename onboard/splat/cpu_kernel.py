@@ -346,7 +346,7 @@ def rasterize_backward(means2d, conics, colors, opacities, depths, limits, offse
     dtype = means2d.dtype
     tiles_x = (width + TILE - 1) // TILE
     n_tiles = offsets.shape[0] - 1
-    out = np.zeros((pairs.shape[0], PAIR_GRADS), dtype)
+    out = np.empty((pairs.shape[0], PAIR_GRADS), dtype)  # each tile fills its rows (zeros behind its last pair)
     half, alpha_max, alpha_min, _, one = _constants(means2d)  # the backward needs no T_MIN: last[] has it
     zero = one - one
     coords = np.arange(max(width, height) + TILE).astype(dtype)
@@ -371,6 +371,7 @@ def rasterize_backward(means2d, conics, colors, opacities, depths, limits, offse
                 B[_GD + p] = grad_depth[y, x]
                 lastp[p] = last[y, x]
                 tile_last = max(tile_last, last[y, x])
+        out[max(tile_last + 1, offsets[tile]):offsets[tile + 1]] = zero  # pairs behind every pixel's last
         xs = coords[x0:x0 + TILE]
         for k in range(tile_last, offsets[tile] - 1, -1):
             g = pairs[k]
@@ -410,7 +411,8 @@ def rasterize_backward(means2d, conics, colors, opacities, depths, limits, offse
                     acc[_P2 + lane] += rp * dy2 + sp * dy2b
             # power = -0.5 (a dx^2 + c dy^2) - b dx dy, dx = px - u: d/du = dpower (a dx + b dy), d/dv = dpower
             # (b dx + c dy), d/da = -dpower dx^2 / 2, d/db = -dpower dx dy, d/dc = -dpower dy^2 / 2
-            s_dx = s_dx2 = s_dy = s_dxdy = s_dy2 = zero
+            # the lane sums -> the pair's (one loop of 16 lanes: LLVM sums each in a vector, emptying acc for the next)
+            s_dx = s_dx2 = s_dy = s_dxdy = s_dy2 = s_r = s_g = s_b = s_o = s_z = zero
             for i in range(TILE):
                 lane = np.uint64(i)
                 dx = xs[lane] - u
@@ -419,15 +421,17 @@ def rasterize_backward(means2d, conics, colors, opacities, depths, limits, offse
                 s_dy += acc[_P1 + lane]
                 s_dxdy += acc[_P1 + lane] * dx
                 s_dy2 += acc[_P2 + lane]
+                s_r += acc[_DR + lane]
+                s_g += acc[_DG + lane]
+                s_b += acc[_DBL + lane]
+                s_o += acc[_DO + lane]
+                s_z += acc[_DZ + lane]
+                for q in (_DO, _P1, _P2, _DR, _DG, _DBL, _DZ):
+                    acc[q + lane] = zero
             s_dx, s_dx2 = o * s_dx, o * s_dx2  # sum(dpower dx), sum(dpower dx^2)
             out[k, 0], out[k, 1] = a * s_dx + b * s_dy, b * s_dx + c * s_dy
             out[k, 2], out[k, 3], out[k, 4] = -half * s_dx2, -s_dxdy, -half * s_dy2
-            for j, q in enumerate((_DR, _DG, _DBL, _DO, _DZ)):  # -> slots 5..9: color (3), opacity, depth
-                total = zero
-                for i in range(TILE):
-                    total += acc[q + np.uint64(i)]
-                out[k, 5 + j] = total
-            acc[:] = zero
+            out[k, 5], out[k, 6], out[k, 7], out[k, 8], out[k, 9] = s_r, s_g, s_b, s_o, s_z  # color, opacity, depth
     return out
 
 
