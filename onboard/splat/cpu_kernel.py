@@ -306,8 +306,8 @@ def rasterize_forward(means2d, conics, colors, opacities, depths, limits, offset
 
 
 # the backward's planes (see rasterize_forward)
-_T, _BEHIND, _SIL, _G0, _G1, _G2, _GD = (np.uint64(j * _PLANE) for j in range(7))
-_PLANES = 7
+_T, _BEHIND, _G0, _G1, _G2, _GD = (np.uint64(j * _PLANE) for j in range(6))
+_PLANES = 6
 # the pair's sums per lane of a row, in their own array (summed once per pair: a horizontal sum per row costs
 # more than the row): the opacity's gradient sum(dalpha G), then sum(dpower dy) and sum(dpower dy^2), with
 # dpower = dalpha o G (so sum(dpower) is o times the first; a lane's dx is the same in every row: these give the
@@ -329,9 +329,10 @@ def _undo(B, lastp, p, valid, k, power, o, cr, cg, cb, z, alpha_max, alpha_min, 
     w = alpha * t_before if hit else zero
     B[_T + p] = t_before if hit else B[_T + p]
     g0, g1, g2, gd = B[_G0 + p], B[_G1 + p], B[_G2 + p], B[_GD + p]
-    # d(out)/d(alpha) = T c - (what is behind) / (1 - alpha); the silhouette: T_final / (1 - alpha)
+    # d(out)/d(alpha) = T c - (what is behind) / (1 - alpha); the silhouette's part, -T_final / (1 - alpha), is in
+    # what is behind
     g_dot_c = g0 * cr + g1 * cg + g2 * cb + gd * z
-    dalpha = t_before * g_dot_c - (B[_BEHIND + p] - B[_SIL + p]) * inv
+    dalpha = t_before * g_dot_c - B[_BEHIND + p] * inv
     B[_BEHIND + p] += w * g_dot_c
     dalpha = dalpha if hit & (raw < alpha_max) else zero  # alpha clamped at 0.99: no gradient
     return g0 * w, g1 * w, g2 * w, gd * w, dalpha * G, dalpha * raw
@@ -353,8 +354,8 @@ def rasterize_backward(means2d, conics, colors, opacities, depths, limits, offse
     for tile in prange(n_tiles):
         x0, y0, x_end, y_end = _tile_bounds(tile, tiles_x, width, height)
         # planes: the transmittance behind the Gaussian being undone; what is behind it (color and depth accumulated
-        # back to front, background included) dotted with the output gradient; the silhouette's gradient times
-        # the final transmittance; the color and depth gradients
+        # back to front, background included) dotted with the output gradient, less the silhouette's gradient times
+        # the final transmittance (d silhouette / d alpha = T_final / (1 - alpha)); the color and depth gradients
         B = np.zeros(_PLANES * _PLANE, dtype)
         acc = np.zeros(_LANE_SUMS * TILE, dtype)
         lastp = np.full(_PLANE, -1, np.int32)  # -1 outside the image and in the padding: no pair reaches it
@@ -365,8 +366,8 @@ def rasterize_backward(means2d, conics, colors, opacities, depths, limits, offse
                 t = final_t[y, x]
                 g0, g1, g2 = grad_color[y, x, 0], grad_color[y, x, 1], grad_color[y, x, 2]
                 B[_T + p] = t
-                B[_BEHIND + p] = t * (g0 * background[0] + g1 * background[1] + g2 * background[2])
-                B[_SIL + p] = grad_silhouette[y, x] * t
+                B[_BEHIND + p] = t * (g0 * background[0] + g1 * background[1] + g2 * background[2]
+                                      - grad_silhouette[y, x])
                 B[_G0 + p], B[_G1 + p], B[_G2 + p] = g0, g1, g2
                 B[_GD + p] = grad_depth[y, x]
                 lastp[p] = last[y, x]
