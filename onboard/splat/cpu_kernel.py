@@ -438,17 +438,28 @@ def rasterize_backward(means2d, conics, colors, opacities, depths, limits, offse
 
 @njit(parallel=True, cache=True)
 def reduce_pairs(pair_grads, pairs, n_gaussians, parts):
-    """Sum the pair slots per Gaussian -> (N, 10). Each of ``parts`` (the threads) owns a range of Gaussians (no
-    write races) and reads every pair's Gaussian index, adding only its own."""
-    out = np.zeros((n_gaussians, PAIR_GRADS), pair_grads.dtype)
+    """Sum the pair slots per Gaussian -> the gradients of means2d (N, 2), conics (N, 3), colors (N, 3), opacities
+    (N,) and depths (N,), each contiguous. Each of ``parts`` (the threads) owns a range of Gaussians (no write races)
+    and reads every pair's Gaussian index, adding only its own."""
+    dtype = pair_grads.dtype
+    g_means2d = np.zeros((n_gaussians, 2), dtype)
+    g_conics = np.zeros((n_gaussians, 3), dtype)
+    g_colors = np.zeros((n_gaussians, 3), dtype)
+    g_opacities = np.zeros(n_gaussians, dtype)
+    g_depths = np.zeros(n_gaussians, dtype)
     for part in prange(parts):
         lo, hi = part * n_gaussians // parts, (part + 1) * n_gaussians // parts
         for k in range(pairs.shape[0]):
             g = pairs[k]
             if lo <= g < hi:
-                for j in range(PAIR_GRADS):
-                    out[g, j] += pair_grads[k, j]
-    return out
+                for j in range(2):
+                    g_means2d[g, j] += pair_grads[k, j]
+                for j in range(3):
+                    g_conics[g, j] += pair_grads[k, 2 + j]
+                    g_colors[g, j] += pair_grads[k, 5 + j]
+                g_opacities[g] += pair_grads[k, 8]
+                g_depths[g] += pair_grads[k, 9]
+    return g_means2d, g_conics, g_colors, g_opacities, g_depths
 
 
 def set_threads(threads: int) -> None:

@@ -74,8 +74,8 @@ class _RasterizeCPU(torch.autograd.Function):
         dtype = arrays[0].dtype
         grads = [g.contiguous().numpy().astype(dtype, copy=False) for g in (grad_color, grad_depth, grad_silhouette)]
         per_pair = cpu_kernel.rasterize_backward(*arrays, offsets, pairs, width, height, bg, final_t, last, *grads)
-        per_g = torch.from_numpy(cpu_kernel.reduce_pairs(per_pair, pairs, arrays[0].shape[0], numba.get_num_threads()))
-        return per_g[:, 0:2], per_g[:, 2:5], per_g[:, 5:8], per_g[:, 8], per_g[:, 9], None, None, None, None
+        per_gaussian = cpu_kernel.reduce_pairs(per_pair, pairs, arrays[0].shape[0], numba.get_num_threads())
+        return *(torch.from_numpy(g) for g in per_gaussian), None, None, None, None
 
 
 def _rasterize_cuda(gaussians: GaussianMap, camera: PinholeIntrinsics, T_world_cam, pose_delta, background):

@@ -43,6 +43,10 @@ def scene(n: int, width: int, height: int, seed: int = 0) -> tuple[GaussianMap, 
 
 
 def step(gm: GaussianMap, cam: PinholeIntrinsics, backend: str) -> None:
+    """One optimisation step's rendering: the gradients emptied (as an optimizer's ``zero_grad`` does), render,
+    loss, backward."""
+    for p in gm.parameters().values():
+        p.grad = None
     out = render(gm, cam, torch.eye(4), background=(0.0, 0.0, 0.0), backend=backend)
     loss = out.color.sum() + out.depth.sum() + out.silhouette.sum()
     loss.backward()
