@@ -172,7 +172,10 @@ class LoopConfig(_Section):
 class ZenohConfig(_Section):
     """Zenoh session of the onboard process and its tools. Multicast scouting is off by default:
     peers are named by ``connect`` / ``listen`` endpoints (e.g. ``tcp/127.0.0.1:7447``). ``tls``
-    is passed through to Zenoh's ``transport/link/tls`` settings for real deployments."""
+    is passed through to Zenoh's ``transport/link/tls`` settings for real deployments. With
+    ``shared_memory`` (on by default), large messages between two sessions on the same computer that both
+    have it on (the camera driver and the onboard process) go through shared memory instead of the socket;
+    a peer on another computer, or one with it off, gets them over the network as before."""
 
     prefix: str = Field(default="drone", min_length=1, description="vehicle key prefix")
     mode: Literal["peer", "client"] = "peer"
@@ -180,6 +183,8 @@ class ZenohConfig(_Section):
     listen: list[str] = Field(default_factory=list)
     scouting: bool = False
     tls: Optional[dict[str, Any]] = None
+    shared_memory: bool = Field(default=True, description="Zenoh's shared-memory transport between processes on "
+                                                          "this computer (transport/shared_memory/enabled)")
 
     @field_validator("prefix")
     @classmethod

@@ -8,12 +8,20 @@ from onboard.runtime.messages import FrameMessage, decode_frame, encode_frame
 from onboard.runtime.transport import keys, open_session
 
 
-def test_stereo_frames_cross_zenoh_on_loopback():
-    listen = open_session(ZenohConfig(listen=["tcp/127.0.0.1:17448"]))
-    talk = open_session(ZenohConfig(connect=["tcp/127.0.0.1:17448"]))
-    got = []
+@pytest.mark.parametrize("listener_shm, talker_shm", [(True, True), (False, False), (True, False)])
+def test_stereo_frames_cross_zenoh_on_loopback(listener_shm, talker_shm):
+    """Frames arrive whole and in order; through shared memory when both sessions have it on, over the socket when
+    either has it off."""
+    listen = open_session(ZenohConfig(listen=["tcp/127.0.0.1:17448"], shared_memory=listener_shm))
+    talk = open_session(ZenohConfig(connect=["tcp/127.0.0.1:17448"], shared_memory=talker_shm))
+    got, via_shm = [], []
     k = keys("testdrone")
-    sub = listen.declare_subscriber(k["stereo"], lambda s: got.append(decode_frame(s.payload.to_bytes())))
+
+    def on_frame(sample):
+        via_shm.append(sample.payload.as_shm() is not None)
+        got.append(decode_frame(sample.payload.to_bytes()))
+
+    sub = listen.declare_subscriber(k["stereo"], on_frame)
     try:
         pub = talk.declare_publisher(k["stereo"])
         rng = np.random.default_rng(0)
@@ -24,6 +32,7 @@ def test_stereo_frames_cross_zenoh_on_loopback():
             pub.put(encode_frame(frames[0]))
             time.sleep(0.1)
         got.clear()
+        via_shm.clear()
         for f in frames:
             pub.put(encode_frame(f))
         deadline = time.time() + 5.0
@@ -31,6 +40,7 @@ def test_stereo_frames_cross_zenoh_on_loopback():
             time.sleep(0.02)
         assert [g.stamp_ns for g in got] == [0, 1, 2, 3, 4]
         np.testing.assert_array_equal(got[3].left, frames[3].left)
+        assert set(via_shm) == {listener_shm and talker_shm}
     finally:
         sub.undeclare()
         talk.close()

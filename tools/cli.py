@@ -55,7 +55,8 @@ def _cmd_replay(a) -> int:
     from onboard.config import ZenohConfig
     from tools.replay import replay
 
-    zcfg = ZenohConfig(prefix=a.prefix, mode=a.mode, connect=a.connect, listen=a.listen)
+    zcfg = ZenohConfig(prefix=a.prefix, mode=a.mode, connect=a.connect, listen=a.listen,
+                       shared_memory=not a.no_shared_memory)
     r = replay(a.src, zcfg, rate=a.rate, encoding=a.encoding, progress=_Progress("replay"),
                wait_for_subscriber_s=a.wait_for_subscriber)
     print(f"published {r['sent']} frames on {a.prefix}/camera/stereo in {r['seconds']:.1f} s; skipped {r['skipped']}")
@@ -193,6 +194,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--connect", action="append", default=[], help="Zenoh endpoint, e.g. tcp/127.0.0.1:7447")
     r.add_argument("--listen", action="append", default=[])
     r.add_argument("--encoding", default="raw", choices=("raw", "png"))
+    r.add_argument("--no-shared-memory", action="store_true",
+                   help="frames over the socket even to a subscriber on this computer (zenoh.shared_memory: false)")
     r.add_argument("--wait-for-subscriber", type=float, default=0.0, metavar="S",
                    help="wait up to S seconds for a subscriber before the first frame (0: publish at once)")
     r.add_argument("--published", metavar="FILE.jsonl",

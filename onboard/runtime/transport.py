@@ -18,6 +18,7 @@ def zenoh_config(cfg: ZenohConfig) -> zenoh.Config:
     c = zenoh.Config()
     c.insert_json5("mode", json.dumps(cfg.mode))
     c.insert_json5("scouting/multicast/enabled", json.dumps(cfg.scouting))
+    c.insert_json5("transport/shared_memory/enabled", json.dumps(cfg.shared_memory))
     if cfg.connect:
         c.insert_json5("connect/endpoints", json.dumps(cfg.connect))
     if cfg.listen:
