@@ -25,8 +25,9 @@ from __future__ import annotations
 
 import numba
 import numpy as np
+from llvmlite import ir
 from numba import njit, prange
-from numba.extending import overload
+from numba.extending import intrinsic, overload
 
 TILE = 16
 ALPHA_MAX = 0.99
@@ -65,6 +66,23 @@ def _exp_neg_overload(x):
         return e * e
 
     return exp_neg_f32
+
+
+@intrinsic
+def opaque(typingctx, x):
+    """``x`` unchanged, as a value LLVM cannot see through (an empty inline asm on its bits; x: a float).
+
+    The kernels keep a pixel's state with unconditional stores of an arithmetic update (``t * (1 - alpha)``,
+    with alpha 0 where the pair does not apply). With a literal 0 or 1 LLVM folds that back into "the new value
+    or the old", and stores it with masked stores (vmaskmovps), which are microcoded on AMD's Zen cores (the
+    forward ran 2-3x slower there than on Intel); with the constants opaque, plain vector stores remain."""
+    def codegen(context, builder, signature, args):
+        (value,) = args
+        bits = ir.IntType(value.type.get_abi_size(context.target_data) * 8)
+        asm = ir.InlineAsm(ir.FunctionType(bits, [bits]), "", "=r,0")
+        return builder.bitcast(builder.call(asm, [builder.bitcast(value, bits)]), value.type)
+
+    return x(x), codegen
 
 
 @njit(cache=True)
@@ -218,21 +236,24 @@ _FORWARD_PLANES = 6
 @njit(cache=True, inline="always")
 def _blend(F, last, p, valid, k, power, o, cr, cg, cb, z, alpha_max, alpha_min, t_min, one, zero):
     """Blend pair ``k`` into pixel ``p`` of the forward's tile buffer ``F`` (``valid``: false in the padding row)
-    -> 1 when the pixel saturates here (it stops before this Gaussian), else 0."""
+    -> 1 when the pixel saturates here (it stops before this Gaussian), else 0. ``one`` and ``zero`` are
+    ``opaque``: every store is unconditional (see ``opaque``)."""
     alpha = min(alpha_max, o * exp_neg(power))
     t = F[p]
+    live = F[_LIVE + p]
     test_t = t * (one - alpha)
-    hit = valid & (F[_LIVE + p] > zero) & (power <= zero) & (alpha >= alpha_min)
+    hit = valid & (live > zero) & (power <= zero) & (alpha >= alpha_min)
     stop = hit & (test_t < t_min)
     use = hit & (test_t >= t_min)
-    w = alpha * t if use else zero
+    alpha_used = alpha if use else zero
+    w = alpha_used * t
     F[_C0 + p] += w * cr
     F[_C1 + p] += w * cg
     F[_C2 + p] += w * cb
     F[_D + p] += w * z
-    F[p] = test_t if use else t
-    last[p] = k if use else last[p]
-    F[_LIVE + p] = zero if stop else F[_LIVE + p]
+    F[p] = t * (one - alpha_used)
+    last[p] = max(last[p], k if use else np.int32(-1))  # k rises from pair to pair
+    F[_LIVE + p] = live * (zero if stop else one)
     return one if stop else zero
 
 
@@ -250,7 +271,8 @@ def rasterize_forward(means2d, conics, colors, opacities, depths, limits, offset
     out_last = np.empty((height, width), np.int32)
     # constants and pixel coordinates in the input's precision: float32 math stays float32
     half, alpha_max, alpha_min, t_min, one = _constants(means2d)
-    zero = one - one
+    zero = opaque(one - one)
+    one = opaque(one)
     coords = np.arange(max(width, height) + TILE).astype(dtype)
     for tile in prange(n_tiles):
         x0, y0, x_end, y_end = _tile_bounds(tile, tiles_x, width, height)
@@ -267,6 +289,7 @@ def rasterize_forward(means2d, conics, colors, opacities, depths, limits, offset
             if remaining == 0:
                 break
             g = pairs[k]
+            k32 = np.int32(k)  # the lanes' pair index in int32, as last[] (int64 lanes take twice the vectors)
             u, v = means2d[g, 0], means2d[g, 1]
             a, b, c = conics[g, 0], conics[g, 1], conics[g, 2]
             o = opacities[g]
@@ -287,9 +310,9 @@ def rasterize_forward(means2d, conics, colors, opacities, depths, limits, offset
                     p = np.uint64(row + i)  # unsigned: no negative-index wrap, so LLVM vectorizes
                     dx = xs[i] - u
                     adx = -half * a * dx * dx
-                    stopped += _blend(F, last, p, True, k, adx + cdy - bdy * dx, o, cr, cg, cb, z, alpha_max,
+                    stopped += _blend(F, last, p, True, k32, adx + cdy - bdy * dx, o, cr, cg, cb, z, alpha_max,
                                       alpha_min, t_min, one, zero)
-                    stopped += _blend(F, last, p + np.uint64(TILE), valid1, k, adx + cdyb - bdyb * dx, o, cr, cg,
+                    stopped += _blend(F, last, p + np.uint64(TILE), valid1, k32, adx + cdyb - bdyb * dx, o, cr, cg,
                                       cb, z, alpha_max, alpha_min, t_min, one, zero)
                 remaining -= int(stopped)
         for y in range(y0, y_end):
@@ -325,9 +348,10 @@ def _undo(B, lastp, p, valid, k, power, o, cr, cg, cb, z, alpha_max, alpha_min, 
     alpha = min(alpha_max, raw)
     hit = valid & (k <= lastp[p]) & (power <= zero) & (alpha >= alpha_min)
     inv = one / (one - alpha)
-    t_before = B[_T + p] * inv  # transmittance before this Gaussian
+    t_after = B[_T + p]
+    t_before = t_after * inv  # transmittance before this Gaussian
     w = alpha * t_before if hit else zero
-    B[_T + p] = t_before if hit else B[_T + p]
+    B[_T + p] = t_after * (inv if hit else one)  # one is opaque: an unconditional store (see ``opaque``)
     g0, g1, g2, gd = B[_G0 + p], B[_G1 + p], B[_G2 + p], B[_GD + p]
     # d(out)/d(alpha) = T c - (what is behind) / (1 - alpha); the silhouette's part, -T_final / (1 - alpha), is in
     # what is behind
@@ -350,6 +374,7 @@ def rasterize_backward(means2d, conics, colors, opacities, depths, limits, offse
     out = np.empty((pairs.shape[0], PAIR_GRADS), dtype)  # each tile fills its rows (zeros behind its last pair)
     half, alpha_max, alpha_min, _, one = _constants(means2d)  # the backward needs no T_MIN: last[] has it
     zero = one - one
+    one = opaque(one)
     coords = np.arange(max(width, height) + TILE).astype(dtype)
     for tile in prange(n_tiles):
         x0, y0, x_end, y_end = _tile_bounds(tile, tiles_x, width, height)
@@ -376,6 +401,7 @@ def rasterize_backward(means2d, conics, colors, opacities, depths, limits, offse
         xs = coords[x0:x0 + TILE]
         for k in range(tile_last, offsets[tile] - 1, -1):
             g = pairs[k]
+            k32 = np.int32(k)  # compared with lastp[] in int32 lanes
             u, v = means2d[g, 0], means2d[g, 1]
             a, b, c = conics[g, 0], conics[g, 1], conics[g, 2]
             o = opacities[g]
@@ -399,9 +425,9 @@ def rasterize_backward(means2d, conics, colors, opacities, depths, limits, offse
                     lane = np.uint64(i)
                     dx = xs[i] - u
                     adx = -half * a * dx * dx
-                    r0, r1, r2, rd, ro, rp = _undo(B, lastp, p, True, k, adx + cdy - bdy * dx, o, cr, cg, cb, z,
+                    r0, r1, r2, rd, ro, rp = _undo(B, lastp, p, True, k32, adx + cdy - bdy * dx, o, cr, cg, cb, z,
                                                    alpha_max, alpha_min, one, zero)
-                    s0, s1, s2, sd, so, sp = _undo(B, lastp, q, valid1, k, adx + cdyb - bdyb * dx, o, cr, cg, cb, z,
+                    s0, s1, s2, sd, so, sp = _undo(B, lastp, q, valid1, k32, adx + cdyb - bdyb * dx, o, cr, cg, cb, z,
                                                    alpha_max, alpha_min, one, zero)
                     acc[_DR + lane] += r0 + s0
                     acc[_DG + lane] += r1 + s1
