@@ -12,8 +12,9 @@ tighter than the box: per row of tiles, the ellipse's x extent over the band of 
 index order and write their slots at their depth rank, then a counting sort into tiles).
 
 Per tile, the loop runs over its Gaussians front to back and, inside, over the rows of the tile within
-the vertical extent of the Gaussian's alpha >= 1/255 ellipse, two rows per step (testing each row's
-span against the tile cost more than the rows it skipped). A row is 16 pixel lanes that LLVM
+the vertical extent of the Gaussian's alpha >= 1/255 ellipse, a row per step (testing each row's
+span against the tile cost more than the rows it skipped; two rows per step were faster with AVX-512's 32
+registers, slower with AVX2's 16). A row is 16 pixel lanes that LLVM
 vectorizes (two AVX2 vectors), the alpha test decides each pixel: every test is a select,
 not a branch, the pixel state is indexed without negative-index wrap-around (unsigned), the float32
 exponential is a polynomial (``exp_neg``; a call to expf would keep the loop scalar), and the backward
@@ -224,25 +225,21 @@ def _row_range(v, a, b, c, limit, y0, y_end):
 
 
 # a tile's per-pixel state lives in one buffer of planes of 256 pixels, so that LLVM sees one array at constant
-# offsets (separate arrays each need run-time overlap checks against the others, at every row); each plane has a
-# padding row after the tile's 16: both kernels work on two rows at a time, and when a pair's last row has no
-# partner the second is the padding, masked
-_N = TILE * TILE
-_PLANE = _N + TILE
+# offsets (separate arrays each need run-time overlap checks against the others, at every row)
+_PLANE = TILE * TILE
 _C0, _C1, _C2, _D, _LIVE = (np.uint64(j * _PLANE) for j in range(1, 6))  # plane 0: the transmittance
 _FORWARD_PLANES = 6
 
 
 @njit(cache=True, inline="always")
-def _blend(F, last, p, valid, k, power, o, cr, cg, cb, z, alpha_max, alpha_min, t_min, one, zero):
-    """Blend pair ``k`` into pixel ``p`` of the forward's tile buffer ``F`` (``valid``: false in the padding row)
-    -> 1 when the pixel saturates here (it stops before this Gaussian), else 0. ``one`` and ``zero`` are
+def _blend(F, last, p, k, power, o, cr, cg, cb, z, alpha_max, alpha_min, t_min, one, zero):
+    """Blend pair ``k`` into pixel ``p`` of the forward's tile buffer ``F`` -> 1 when the pixel saturates here (it stops before this Gaussian), else 0. ``one`` and ``zero`` are
     ``opaque``: every store is unconditional (see ``opaque``)."""
     alpha = min(alpha_max, o * exp_neg(power))
     t = F[p]
     live = F[_LIVE + p]
     test_t = t * (one - alpha)
-    hit = valid & (live > zero) & (power <= zero) & (alpha >= alpha_min)
+    hit = (live > zero) & (power <= zero) & (alpha >= alpha_min)
     stop = hit & (test_t < t_min)
     use = hit & (test_t >= t_min)
     alpha_used = alpha if use else zero
@@ -260,7 +257,7 @@ def _blend(F, last, p, valid, k, power, o, cr, cg, cb, z, alpha_max, alpha_min, 
 @njit(parallel=True, cache=True, fastmath=True)
 def rasterize_forward(means2d, conics, colors, opacities, depths, limits, offsets, pairs, width, height, background):
     """-> color (H, W, 3), depth (H, W), final transmittance (H, W), last contributing pair (H, W) int32
-    (-1: none). Each Gaussian visits the rows of its alpha >= 1/255 ellipse, two per step (``_blend`` per
+    (-1: none). Each Gaussian visits the rows of its alpha >= 1/255 ellipse, a row per step (``_blend`` per
     pixel); a row is 16 vectorized lanes (every test a select, no branch)."""
     dtype = means2d.dtype
     tiles_x = (width + TILE - 1) // TILE
@@ -278,8 +275,8 @@ def rasterize_forward(means2d, conics, colors, opacities, depths, limits, offset
         x0, y0, x_end, y_end = _tile_bounds(tile, tiles_x, width, height)
         # planes: transmittance, color, depth, live (1: inside the image and not yet saturated)
         F = np.zeros(_FORWARD_PLANES * _PLANE, dtype)
-        F[:_N] = one
-        last = np.full(_PLANE, -1, np.int32)  # the padding row stays -1 and not live
+        F[:_PLANE] = one
+        last = np.full(_PLANE, -1, np.int32)
         for y in range(y0, y_end):
             for x in range(x0, x_end):
                 F[_LIVE + np.uint64((y - y0) * TILE + (x - x0))] = one
@@ -296,24 +293,17 @@ def rasterize_forward(means2d, conics, colors, opacities, depths, limits, offset
             limit = limits[g]
             cr, cg, cb, z = colors[g, 0], colors[g, 1], colors[g, 2], depths[g]
             ya, yb = _row_range(v, a, b, c, limit, y0, y_end)
-            for y in range(ya, yb, 2):  # two rows at a time
-                valid1 = y + 1 < yb  # else the second row is the padding, masked
+            for y in range(ya, yb):
                 dy = coords[y] - v
                 cdy = -half * c * dy * dy
                 bdy = b * dy
-                dyb = dy + one
-                cdyb = -half * c * dyb * dyb
-                bdyb = b * dyb
                 row = (y - y0) * TILE
                 stopped = zero  # a float count: an int64 one would narrow the vectors
                 for i in range(TILE):
                     p = np.uint64(row + i)  # unsigned: no negative-index wrap, so LLVM vectorizes
                     dx = xs[i] - u
-                    adx = -half * a * dx * dx
-                    stopped += _blend(F, last, p, True, k32, adx + cdy - bdy * dx, o, cr, cg, cb, z, alpha_max,
-                                      alpha_min, t_min, one, zero)
-                    stopped += _blend(F, last, p + np.uint64(TILE), valid1, k32, adx + cdyb - bdyb * dx, o, cr, cg,
-                                      cb, z, alpha_max, alpha_min, t_min, one, zero)
+                    stopped += _blend(F, last, p, k32, -half * a * dx * dx + cdy - bdy * dx, o, cr, cg, cb, z,
+                                      alpha_max, alpha_min, t_min, one, zero)
                 remaining -= int(stopped)
         for y in range(y0, y_end):
             for x in range(x0, x_end):
@@ -340,13 +330,12 @@ _LANE_SUMS = 7
 
 
 @njit(cache=True, inline="always")
-def _undo(B, lastp, p, valid, k, power, o, cr, cg, cb, z, alpha_max, alpha_min, one, zero):
-    """Undo pair ``k`` at pixel ``p`` of the backward's tile buffer ``B`` (back to front; ``valid``: false in the
-    padding row) -> its weight times the color and depth gradients (4), dalpha G, dalpha o G (dpower)."""
+def _undo(B, lastp, p, k, power, o, cr, cg, cb, z, alpha_max, alpha_min, one, zero):
+    """Undo pair ``k`` at pixel ``p`` of the backward's tile buffer ``B`` (back to front) -> its weight times the color and depth gradients (4), dalpha G, dalpha o G (dpower)."""
     G = exp_neg(power)
     raw = o * G
     alpha = min(alpha_max, raw)
-    hit = valid & (k <= lastp[p]) & (power <= zero) & (alpha >= alpha_min)
+    hit = (k <= lastp[p]) & (power <= zero) & (alpha >= alpha_min)
     inv = one / (one - alpha)
     t_after = B[_T + p]
     t_before = t_after * inv  # transmittance before this Gaussian
@@ -366,8 +355,8 @@ def _undo(B, lastp, p, valid, k, power, o, cr, cg, cb, z, alpha_max, alpha_min, 
 def rasterize_backward(means2d, conics, colors, opacities, depths, limits, offsets, pairs, width, height,
                        background, final_t, last, grad_color, grad_depth, grad_silhouette):
     """Gradient of each (tile, Gaussian) pair -> (P, 10): du, dv, da, db, dc, dcolor (3), dopacity, ddepth.
-    Back to front over the rows each Gaussian reached in the forward, 16 lanes a row as in the forward, two rows
-    per step (``_undo`` per pixel)."""
+    Back to front over the rows each Gaussian reached in the forward, 16 lanes a row as in the forward (``_undo``
+    per pixel)."""
     dtype = means2d.dtype
     tiles_x = (width + TILE - 1) // TILE
     n_tiles = offsets.shape[0] - 1
@@ -383,7 +372,7 @@ def rasterize_backward(means2d, conics, colors, opacities, depths, limits, offse
         # the final transmittance (d silhouette / d alpha = T_final / (1 - alpha)); the color and depth gradients
         B = np.zeros(_PLANES * _PLANE, dtype)
         acc = np.zeros(_LANE_SUMS * TILE, dtype)
-        lastp = np.full(_PLANE, -1, np.int32)  # -1 outside the image and in the padding: no pair reaches it
+        lastp = np.full(_PLANE, -1, np.int32)  # -1 outside the image: no pair reaches it
         tile_last = -1
         for y in range(y0, y_end):
             for x in range(x0, x_end):
@@ -408,34 +397,25 @@ def rasterize_backward(means2d, conics, colors, opacities, depths, limits, offse
             limit = limits[g]
             cr, cg, cb, z = colors[g, 0], colors[g, 1], colors[g, 2], depths[g]
             ya, yb = _row_range(v, a, b, c, limit, y0, y_end)
-            for y in range(ya, yb, 2):  # two rows at a time: the lane sums are added once per two rows
-                valid1 = y + 1 < yb  # else the second row is the padding, masked
+            for y in range(ya, yb):
                 dy = coords[y] - v
                 dy2 = dy * dy
                 cdy = -half * c * dy2
                 bdy = b * dy
-                dyb = dy + one
-                dy2b = dyb * dyb
-                cdyb = -half * c * dy2b
-                bdyb = b * dyb
                 row = (y - y0) * TILE
                 for i in range(TILE):
                     p = np.uint64(row + i)  # unsigned: no negative-index wrap, so LLVM vectorizes
-                    q = p + np.uint64(TILE)  # the next row (the padding row when the pair has none)
                     lane = np.uint64(i)
                     dx = xs[i] - u
-                    adx = -half * a * dx * dx
-                    r0, r1, r2, rd, ro, rp = _undo(B, lastp, p, True, k32, adx + cdy - bdy * dx, o, cr, cg, cb, z,
-                                                   alpha_max, alpha_min, one, zero)
-                    s0, s1, s2, sd, so, sp = _undo(B, lastp, q, valid1, k32, adx + cdyb - bdyb * dx, o, cr, cg, cb, z,
-                                                   alpha_max, alpha_min, one, zero)
-                    acc[_DR + lane] += r0 + s0
-                    acc[_DG + lane] += r1 + s1
-                    acc[_DBL + lane] += r2 + s2
-                    acc[_DZ + lane] += rd + sd
-                    acc[_DO + lane] += ro + so
-                    acc[_P1 + lane] += rp * dy + sp * dyb
-                    acc[_P2 + lane] += rp * dy2 + sp * dy2b
+                    r0, r1, r2, rd, ro, rp = _undo(B, lastp, p, k32, -half * a * dx * dx + cdy - bdy * dx, o, cr, cg,
+                                                   cb, z, alpha_max, alpha_min, one, zero)
+                    acc[_DR + lane] += r0
+                    acc[_DG + lane] += r1
+                    acc[_DBL + lane] += r2
+                    acc[_DZ + lane] += rd
+                    acc[_DO + lane] += ro
+                    acc[_P1 + lane] += rp * dy
+                    acc[_P2 + lane] += rp * dy2
             # power = -0.5 (a dx^2 + c dy^2) - b dx dy, dx = px - u: d/du = dpower (a dx + b dy), d/dv = dpower
             # (b dx + c dy), d/da = -dpower dx^2 / 2, d/db = -dpower dx dy, d/dc = -dpower dy^2 / 2
             # the lane sums -> the pair's (one loop of 16 lanes: LLVM sums each in a vector, emptying acc for the next)
