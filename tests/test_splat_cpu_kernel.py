@@ -2,7 +2,7 @@
 import numba
 import numpy as np
 
-from onboard.splat.cpu_kernel import TILE, alpha_limits, bin_gaussians, exp_neg
+from onboard.splat.cpu_kernel import TILE, alpha_limits, bin_gaussians, exp_neg, opaque
 
 
 @numba.njit(fastmath=True)
@@ -20,6 +20,16 @@ def test_float32_exponential_is_within_1e_6_where_alpha_can_reach_1_over_255_and
     # below ln(1/255) it is clamped at e^-6: still under 1/255, so such a Gaussian is not drawn at any opacity
     assert np.all(_exp_neg_all(np.array([-6.0, -50.0, -1e30], np.float32)) < 1 / 255)
     np.testing.assert_allclose(_exp_neg_all(x), np.exp(x), rtol=1e-15)  # float64: the exact exponential
+
+
+@numba.njit
+def _opaque_sum(x):
+    return opaque(x) + opaque(x - x)  # x - x folds to 0 for LLVM, not the opaque one
+
+
+def test_opaque_passes_its_value_through_unchanged_in_both_precisions():
+    for value in (np.float32(0.1), np.float32(-3e-39), np.float64(1 / 3), np.float64(-1e300)):
+        assert _opaque_sum(value) == value  # bit for bit: a float32 comes back as its exact float32 value
 
 
 def _random_screen_gaussians(n, width, height, seed):

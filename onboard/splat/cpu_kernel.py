@@ -6,15 +6,16 @@ float32 (speed) and float64 (gradcheck), and ``prange`` over tiles gives multi-t
 write races: every pixel belongs to one tile, and the backward writes each tile's gradient of a
 Gaussian into that (tile, Gaussian) pair's own slot, summed per Gaussian afterwards (no atomics).
 
-Binning: 16x16 tiles; a Gaussian is listed in every tile of its box (``radii``) that
-the ellipse where its alpha reaches 1/255 enters (exact for each opacity and orientation, and
-tighter than the box: per row of tiles, the ellipse's x extent over the band of rows); lists are in depth order (one global argsort; the Gaussians are read in
-index order and write their slots at their depth rank, then a counting sort into tiles).
+Binning: 16x16 tiles; a Gaussian is listed in every tile of its box (``radii``) that the ellipse where
+its alpha reaches 1/255 enters (exact for each opacity and orientation, and tighter than the box: per row
+of tiles, the ellipse's x extent over the band of rows); lists are in depth order (one global argsort;
+the Gaussians are read in index order and write their slots at their depth rank, then a counting sort
+into tiles).
 
 Per tile, the loop runs over its Gaussians front to back and, inside, over the rows of the tile within
 the vertical extent of the Gaussian's alpha >= 1/255 ellipse, a row per step (testing each row's
-span against the tile cost more than the rows it skipped; two rows per step were faster with AVX-512's 32
-registers, slower with AVX2's 16). A row is 16 pixel lanes that LLVM
+span against the tile cost more than the rows it skipped; two rows per step, faster where the kernels were
+first tuned, with AVX-512's 32 vector registers, were no faster with AVX2's 16). A row is 16 pixel lanes that LLVM
 vectorizes (two AVX2 vectors), the alpha test decides each pixel: every test is a select,
 not a branch, the pixel state is indexed without negative-index wrap-around (unsigned), the float32
 exponential is a polynomial (``exp_neg``; a call to expf would keep the loop scalar), and the backward
@@ -75,8 +76,9 @@ def opaque(typingctx, x):
 
     The kernels keep a pixel's state with unconditional stores of an arithmetic update (``t * (1 - alpha)``,
     with alpha 0 where the pair does not apply). With a literal 0 or 1 LLVM folds that back into "the new value
-    or the old", and stores it with masked stores (vmaskmovps), which are microcoded on AMD's Zen cores (the
-    forward ran 2-3x slower there than on Intel); with the constants opaque, plain vector stores remain."""
+    or the old", and stores it with masked stores (vmaskmovps), which are microcoded on AMD's Zen cores (there the
+    forward took 12-17 % and the backward 18-22 % longer with them); with the constants opaque, plain vector stores
+    remain."""
     def codegen(context, builder, signature, args):
         (value,) = args
         bits = ir.IntType(value.type.get_abi_size(context.target_data) * 8)
@@ -233,8 +235,8 @@ _FORWARD_PLANES = 6
 
 @njit(cache=True, inline="always")
 def _blend(F, last, p, k, power, o, cr, cg, cb, z, alpha_max, alpha_min, t_min, one, zero):
-    """Blend pair ``k`` into pixel ``p`` of the forward's tile buffer ``F`` -> 1 when the pixel saturates here (it stops before this Gaussian), else 0. ``one`` and ``zero`` are
-    ``opaque``: every store is unconditional (see ``opaque``)."""
+    """Blend pair ``k`` into pixel ``p`` of the forward's tile buffer ``F`` -> 1 when the pixel saturates here (it
+    stops before this Gaussian), else 0. ``one`` and ``zero`` are ``opaque``: every store is unconditional."""
     alpha = min(alpha_max, o * exp_neg(power))
     t = F[p]
     live = F[_LIVE + p]
@@ -331,7 +333,8 @@ _LANE_SUMS = 7
 
 @njit(cache=True, inline="always")
 def _undo(B, lastp, p, k, power, o, cr, cg, cb, z, alpha_max, alpha_min, one, zero):
-    """Undo pair ``k`` at pixel ``p`` of the backward's tile buffer ``B`` (back to front) -> its weight times the color and depth gradients (4), dalpha G, dalpha o G (dpower)."""
+    """Undo pair ``k`` at pixel ``p`` of the backward's tile buffer ``B`` (back to front) -> its weight times the
+    color and depth gradients (4), dalpha G, dalpha o G (dpower)."""
     G = exp_neg(power)
     raw = o * G
     alpha = min(alpha_max, raw)
