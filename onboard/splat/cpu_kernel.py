@@ -41,14 +41,29 @@ PAIR_GRADS = 10  # du, dv, da, db, dc, dr, dg, db, dopacity, ddepth
 # exp(x) for x <= 0 in the kernels. float64 (gradcheck, the reference comparison) calls np.exp; float32 uses
 # a polynomial, because a call to expf is what keeps LLVM from vectorizing the 16-pixel rows. Only
 # x >= ln(1/255) ~ -5.54 matters (a smaller exponent gives alpha < 1/255, which is not drawn), so x is clamped
-# at -6 (e^-6 < 1/255 still) and e^x = (e^(x/4))^4, with e^(x/4), x/4 in [-1.5, 0], the degree-8 Chebyshev
-# interpolant in s = x/4 + 0.75 (centred: |s| <= 0.75): 12 arithmetic operations, relative error < 1e-6
-# in float32 (the 2^n of a range reduction would cost as much again in selects).
+# at -6 (e^-6 < 1/255 still). e^x = 2^t, t = x log2(e) = n + f with n = floor(t + 1/2), |f| <= 1/2: 2^f is the
+# degree-5 Chebyshev interpolant, and 2^n is added to its exponent bits (``_times_pow2``): 11 operations,
+# relative error < 7e-7 in float32. (Before: (e^(x/4))^4 with a degree-8 polynomial, 12 operations in one chain
+# of dependent ones; this is 2-7 % faster in the kernels on an AVX2 machine.)
 _F32 = np.float32
-_EXP_FLOOR, _QUARTER, _CENTRE = _F32(-6.0), _F32(0.25), _F32(0.75)
-_E8, _E7, _E6, _E5, _E4, _E3, _E2, _E1, _E0 = (_F32(c) for c in np.polynomial.Chebyshev.interpolate(
-    lambda s: np.exp(s - 0.75), 8, domain=[-0.75, 0.75]).convert(
-    kind=np.polynomial.Polynomial, domain=[-1, 1], window=[-1, 1]).coef[::-1])  # plain monomials in s
+_EXP_FLOOR, _LOG2E, _HALF = _F32(-6.0), _F32(np.log2(np.e)), _F32(0.5)
+_EXP2_5, _EXP2_4, _EXP2_3, _EXP2_2, _EXP2_1, _EXP2_0 = (_F32(c) for c in np.polynomial.Chebyshev.interpolate(
+    lambda f: 2.0 ** f, 5, domain=[-0.5, 0.5]).convert(
+    kind=np.polynomial.Polynomial, domain=[-1, 1], window=[-1, 1]).coef[::-1])  # plain monomials in f
+
+
+@intrinsic
+def _times_pow2(typingctx, p, n):
+    """p 2^n for a float32 p and an int32 n, by adding n to p's exponent bits (p and the result normal)."""
+    def codegen(context, builder, signature, args):
+        value, k = args
+        i32 = ir.IntType(32)
+        bits = builder.add(builder.bitcast(value, i32), builder.shl(k, ir.Constant(i32, 23)))
+        return builder.bitcast(bits, value.type)
+
+    if p != numba.types.float32 or n != numba.types.int32:
+        return None
+    return p(p, n), codegen
 
 
 def exp_neg(x):
@@ -62,10 +77,11 @@ def _exp_neg_overload(x):
         return lambda x: np.exp(x)
 
     def exp_neg_f32(x):
-        s = max(x, _EXP_FLOOR) * _QUARTER + _CENTRE
-        e = ((((((((_E8 * s + _E7) * s + _E6) * s + _E5) * s + _E4) * s + _E3) * s + _E2) * s + _E1) * s + _E0)
-        e = e * e
-        return e * e
+        t = max(x, _EXP_FLOOR) * _LOG2E
+        n = np.floor(t + _HALF)
+        f = t - n
+        e = ((((_EXP2_5 * f + _EXP2_4) * f + _EXP2_3) * f + _EXP2_2) * f + _EXP2_1) * f + _EXP2_0
+        return _times_pow2(e, np.int32(n))
 
     return exp_neg_f32
 
