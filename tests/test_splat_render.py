@@ -124,6 +124,26 @@ def test_fitting_gaussians_to_a_rendered_target_raises_psnr():
     assert psnr[0] < 20 and psnr[-1] > 28, (psnr[0], psnr[-1])
 
 
+def test_a_render_whose_colors_need_no_gradient_skips_them_and_keeps_every_other_gradient():
+    """With the colors frozen the cpu backend's backward leaves out their sums (pose-only tracking): the pose's and
+    the other attributes' gradients are those of the full backward, and the colors get none."""
+    def gradients(freeze_colors):
+        gm = _scene(12, seed=2)
+        gm.colors.requires_grad_(not freeze_colors)
+        delta = torch.zeros(6, dtype=torch.float64, requires_grad=True)
+        color, depth, silhouette = _render_all(gm, "cpu", pose_delta=delta)
+        w = torch.rand(36, 48, 3, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
+        ((color * w).sum() + depth.sum() + silhouette.sum()).backward()
+        return delta.grad, {name: p.grad for name, p in gm.parameters().items()}
+
+    pose_full, full = gradients(False)
+    pose_frozen, frozen = gradients(True)
+    assert frozen["colors"] is None and full["colors"].abs().sum() > 0
+    torch.testing.assert_close(pose_frozen, pose_full, atol=1e-12, rtol=1e-10)
+    for name in ("means", "log_scales", "quats", "logit_opacities"):
+        torch.testing.assert_close(frozen[name], full[name], atol=1e-12, rtol=1e-10)
+
+
 def test_a_perturbed_pose_is_recovered_from_renders_of_a_fixed_map():
     gm = _scene(80, seed=4, dtype=torch.float64)
     cam = PinholeIntrinsics(120.0, 120.0, 47.5, 35.5, 96, 72)

@@ -370,12 +370,30 @@ def _undo(B, lastp, p, k, power, o, cr, cg, cb, z, alpha_max, alpha_min, one, ze
     return g0 * w, g1 * w, g2 * w, gd * w, dalpha * G, dalpha * raw
 
 
-@njit(parallel=True, cache=True, fastmath=True, error_model="numpy")  # numpy: 1 / x without a branch
+@njit(parallel=True, cache=True, fastmath=True, error_model="numpy")
 def rasterize_backward(means2d, conics, colors, opacities, depths, limits, offsets, pairs, width, height,
                        background, final_t, last, grad_color, grad_depth, grad_silhouette):
     """Gradient of each (tile, Gaussian) pair -> (P, 10): du, dv, da, db, dc, dcolor (3), dopacity, ddepth.
     Back to front over the rows each Gaussian reached in the forward, 16 lanes a row as in the forward (``_undo``
     per pixel)."""
+    return _backward(means2d, conics, colors, opacities, depths, limits, offsets, pairs, width, height, background,
+                     final_t, last, grad_color, grad_depth, grad_silhouette, True)
+
+
+@njit(parallel=True, cache=True, fastmath=True, error_model="numpy")
+def rasterize_backward_without_colors(means2d, conics, colors, opacities, depths, limits, offsets, pairs, width,
+                                      height, background, final_t, last, grad_color, grad_depth, grad_silhouette):
+    """``rasterize_backward`` without the colors' gradients (their slots 0), for a render whose colors need none
+    (pose-only tracking): 3 of the 7 lane sums fewer, the backward 7-14 % faster."""
+    return _backward(means2d, conics, colors, opacities, depths, limits, offsets, pairs, width, height, background,
+                     final_t, last, grad_color, grad_depth, grad_silhouette, False)
+
+
+# numpy's error model: 1 / x without a branch. Inlined into the two entries above with color_grads a constant,
+# so that each compiles its own loop without the branch (a run-time flag in the loop kept LLVM from vectorizing it)
+@njit(cache=True, inline="always", fastmath=True, error_model="numpy")
+def _backward(means2d, conics, colors, opacities, depths, limits, offsets, pairs, width, height, background,
+              final_t, last, grad_color, grad_depth, grad_silhouette, color_grads):
     dtype = means2d.dtype
     tiles_x = (width + TILE - 1) // TILE
     n_tiles = offsets.shape[0] - 1
@@ -428,9 +446,10 @@ def rasterize_backward(means2d, conics, colors, opacities, depths, limits, offse
                     dx = xs[i] - u
                     r0, r1, r2, rd, ro, rp = _undo(B, lastp, p, k32, -half * a * dx * dx + cdy - bdy * dx, o, cr, cg,
                                                    cb, z, alpha_max, alpha_min, one, zero)
-                    acc[_DR + lane] += r0
-                    acc[_DG + lane] += r1
-                    acc[_DBL + lane] += r2
+                    if color_grads:
+                        acc[_DR + lane] += r0
+                        acc[_DG + lane] += r1
+                        acc[_DBL + lane] += r2
                     acc[_DZ + lane] += rd
                     acc[_DO + lane] += ro
                     acc[_P1 + lane] += rp * dy

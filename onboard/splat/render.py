@@ -73,9 +73,14 @@ class _RasterizeCPU(torch.autograd.Function):
         arrays, offsets, pairs, bg, final_t, last, width, height = ctx.saved
         dtype = arrays[0].dtype
         grads = [g.contiguous().numpy().astype(dtype, copy=False) for g in (grad_color, grad_depth, grad_silhouette)]
-        per_pair = cpu_kernel.rasterize_backward(*arrays, offsets, pairs, width, height, bg, final_t, last, *grads)
-        per_gaussian = cpu_kernel.reduce_pairs(per_pair, pairs, arrays[0].shape[0], numba.get_num_threads())
-        return *(torch.from_numpy(g) for g in per_gaussian), None, None, None, None
+        color_grads = ctx.needs_input_grad[2]  # pose-only tracking: the colors need none
+        backward = cpu_kernel.rasterize_backward if color_grads else cpu_kernel.rasterize_backward_without_colors
+        per_pair = backward(*arrays, offsets, pairs, width, height, bg, final_t, last, *grads)
+        per_gaussian = [torch.from_numpy(g) for g in
+                        cpu_kernel.reduce_pairs(per_pair, pairs, arrays[0].shape[0], numba.get_num_threads())]
+        if not color_grads:
+            per_gaussian[2] = None
+        return *per_gaussian, None, None, None, None
 
 
 def _rasterize_cuda(gaussians: GaussianMap, camera: PinholeIntrinsics, T_world_cam, pose_delta, background):

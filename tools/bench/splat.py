@@ -1,5 +1,6 @@
 """Gaussian rasterizer speed on CPU: forward + backward of color + depth + silhouette (2 threads),
-the pure-torch reference in the same run, first-call (JIT) time, workspace memory, 1 -> 2 threads.
+the pure-torch reference in the same run, first-call (JIT) time, workspace memory, 1 -> 2 threads,
+and a tracking step (the map frozen, the gradient to the pose only).
 
 Scenes: N Gaussians (anisotropic, random orientations) filling the view of a camera at 2-12 m,
 sized so that the image is covered several times over (a mapping-like workload).
@@ -9,6 +10,7 @@ sized so that the image is covered several times over (a mapping-like workload).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import subprocess
 import sys
@@ -42,14 +44,22 @@ def scene(n: int, width: int, height: int, seed: int = 0) -> tuple[GaussianMap, 
     return gm, cam
 
 
-def step(gm: GaussianMap, cam: PinholeIntrinsics, backend: str) -> None:
+def step(gm: GaussianMap, cam: PinholeIntrinsics, backend: str, pose_delta: torch.Tensor | None = None) -> None:
     """One optimisation step's rendering: the gradients emptied (as an optimizer's ``zero_grad`` does), render,
-    loss, backward."""
-    for p in gm.parameters().values():
-        p.grad = None
-    out = render(gm, cam, torch.eye(4), background=(0.0, 0.0, 0.0), backend=backend)
+    loss, backward. With ``pose_delta`` (6,) and the map frozen: a tracking step (gradient to the pose only)."""
+    for p in [*gm.parameters().values(), pose_delta]:
+        if p is not None:
+            p.grad = None
+    out = render(gm, cam, torch.eye(4), pose_delta=pose_delta, background=(0.0, 0.0, 0.0), backend=backend)
     loss = out.color.sum() + out.depth.sum() + out.silhouette.sum()
     loss.backward()
+
+
+def tracking_step_ms(gm: GaussianMap, cam: PinholeIntrinsics) -> float:
+    """Median ms of a tracking step (the map frozen, the gradient to the pose only), 2 threads."""
+    frozen = dataclasses.replace(gm, **{name: p.detach() for name, p in gm.parameters().items()})
+    delta = torch.zeros(6, requires_grad=True)
+    return timed(lambda: step(frozen, cam, "cpu", delta), 7)[0]
 
 
 def timed(fn, repeats: int) -> tuple[float, float]:
@@ -79,8 +89,8 @@ def main(argv: list[str] | None = None) -> None:
     print(f"first call: {float(cold.stdout):.1f} s with an empty numba cache (compile), {warm_s:.1f} s from the "
           f"cache\n")
     print("| case | target | cpu kernel, 2 threads: median (best) of 7 | 1 thread | pure torch | torch / kernel | pairs "
-          "| workspace |")
-    print("|---|---|---|---|---|---|---|---|")
+          "| workspace | tracking step (pose only) |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for i, ((w, h), n) in enumerate(CASES[:1] if a.quick else CASES):
         gm, cam = scene(n, w, h)
         cpu_kernel.set_threads(2)
@@ -89,6 +99,7 @@ def main(argv: list[str] | None = None) -> None:
         one_ms = timed(lambda: step(gm, cam, "cpu"), 3)[0]
         cpu_kernel.set_threads(2)
         torch_ms = timed(lambda: step(gm, cam, "reference"), 1)[0] if i == 0 else float("nan")
+        tracking_ms = tracking_step_ms(gm, cam)
         with torch.no_grad():
             from onboard.splat.projection import project
 
@@ -104,7 +115,7 @@ def main(argv: list[str] | None = None) -> None:
         ratio_txt = "" if np.isnan(ratio) else f"{ratio:.1f}x"
         print(f"| {w}x{h}, {n // 1000}k | <= {TARGET_MS[i]} ms | {kernel_ms:.0f} ms ({best_ms:.0f}) | {one_ms:.0f} ms "
               f"({one_ms / kernel_ms:.2f}x) | {torch_txt} | {ratio_txt} | {pairs.size / 1e6:.2f} M | "
-              f"{workspace_mb:.0f} MB |", flush=True)
+              f"{workspace_mb:.0f} MB | {tracking_ms:.0f} ms |", flush=True)
 
 
 if __name__ == "__main__":
