@@ -94,7 +94,8 @@ def opaque(typingctx, x):
     with alpha 0 where the pair does not apply). With a literal 0 or 1 LLVM folds that back into "the new value
     or the old", and stores it with masked stores (vmaskmovps), which are microcoded on AMD's Zen cores (there the
     forward took 12-17 % and the backward 18-22 % longer with them); with the constants opaque, plain vector stores
-    remain."""
+    remain. The asm's operand is a general-purpose register ("=r,0"), which x86-64 and AArch64 both have; only
+    x86-64 has been run here."""
     def codegen(context, builder, signature, args):
         (value,) = args
         bits = ir.IntType(value.type.get_abi_size(context.target_data) * 8)
