@@ -20,6 +20,7 @@ import numpy as np
 import torch
 from numba import njit, prange
 
+from .cpu_kernel import alpha_limits
 from .gaussians import GaussianMap
 from .projection import DILATION_PX2, NEAR_M, Projected, camera_from_world, view_clamp
 
@@ -46,9 +47,10 @@ def _rotation(qw, qx, qy, qz):
 @njit(cache=True, inline="always")
 def _screen(mx, my, mz, s0, s1, s2, R, cam, fx, fy, lims, drawn):
     """The EWA covariance of one Gaussian. cam: camera-from-world R (9, row-major) and t (3); z is replaced by 1
-    where it is not beyond the near plane or ``drawn`` is false (such a Gaussian stays finite). -> camera point (px, py, z), z_safe, the clamped
-    ratios x/z, y/z and whether each is inside its clamp, rows w0, w1 of J R_cw, the dots d0, d1 of w0, w1 with
-    R's columns, the rows m0, m1 = d s of J R_cw R S and the 2D covariance (a, b, c) with the dilation."""
+    where it is not beyond the near plane or ``drawn`` is false (such a Gaussian stays finite). -> camera point
+    (px, py, z), z_safe, the clamped ratios x/z, y/z and whether each is inside its clamp, rows w0, w1 of J R_cw,
+    the dots d0, d1 of w0, w1 with R's columns, the rows m0, m1 = d s of J R_cw R S and the 2D covariance (a, b, c)
+    with the dilation."""
     r00, r01, r02, r10, r11, r12, r20, r21, r22, t0, t1, t2 = cam
     px = r00 * mx + r01 * my + r02 * mz + t0
     py = r10 * mx + r11 * my + r12 * mz + t1
@@ -79,9 +81,9 @@ def _camera(R_cw, t_cw):
 
 
 @njit(cache=True, fastmath=True, error_model="numpy")
-def _forward_range(lo, hi, means, scales, quats, log_opacity, cam, fx, fy, cx, cy, width, height, lims, means2d,
-                   conics, depths, radii):
-    """Gaussians lo .. hi - 1 (flat (N * k,) arrays; log_opacity = ln(max(255 o, 1))): the outputs of
+def _forward_range(lo, hi, means, scales, quats, limits, cam, fx, fy, cx, cy, width, height, lims, means2d, conics,
+                   depths, radii):
+    """Gaussians lo .. hi - 1 (flat (N * k,) arrays; limits: ``cpu_kernel.alpha_limits``): the outputs of
     ``project_forward``, one vectorized loop."""
     for g in range(np.uint64(lo), np.uint64(hi)):
         g2, g3 = g * _U2, g * _U3
@@ -98,14 +100,14 @@ def _forward_range(lo, hi, means, scales, quats, log_opacity, cam, fx, fy, cx, c
         means2d[g2], means2d[g2 + _U1] = u, v
         mid = 0.5 * (a + c)
         lam = mid + np.sqrt(max(mid * mid - det, 0.1))
-        r = np.ceil(np.sqrt(2 * log_opacity[g]) * np.sqrt(max(lam, 0.0)))  # the extent in sigmas times the sigma
+        r = np.ceil(np.sqrt(limits[g]) * np.sqrt(max(lam, 0.0)))  # the extent in sigmas times the sigma
         on_screen = (u + r > 0) & (u - r < width) & (v + r > 0) & (v - r < height)
         radii[g] = np.int32(r) if ok & on_screen & (r > 0) else np.int32(0)
 
 
 @njit(parallel=True, cache=True)
-def project_forward(means, scales, quats, log_opacity, cam, fx, fy, cx, cy, width, height, lims):
-    """(N, 3) world means, (N, 3) scales, (N, 4) quaternions (normalised here), (N,) ln(max(255 opacity, 1)),
+def project_forward(means, scales, quats, limits, cam, fx, fy, cx, cy, width, height, lims):
+    """(N, 3) world means, (N, 3) scales, (N, 4) quaternions (normalised here), (N,) ``cpu_kernel.alpha_limits``,
     cam = ``_camera(R_cw, t_cw)``, lims = ``projection.view_clamp`` -> means2d (N, 2) px, conics (N, 3), depths (N,)
     camera z, radii (N,) int32 (0: not drawn)."""
     n = means.shape[0]
@@ -116,7 +118,7 @@ def project_forward(means, scales, quats, log_opacity, cam, fx, fy, cx, cy, widt
     radii = np.zeros(n, np.int32)
     flat = (means.reshape(n * 3), scales.reshape(n * 3), quats.reshape(n * 4))
     for chunk in prange(_CHUNKS):
-        _forward_range(chunk * n // _CHUNKS, (chunk + 1) * n // _CHUNKS, *flat, log_opacity, cam, fx, fy, cx, cy,
+        _forward_range(chunk * n // _CHUNKS, (chunk + 1) * n // _CHUNKS, *flat, limits, cam, fx, fy, cx, cy,
                        width, height, lims, means2d.reshape(n * 2), conics.reshape(n * 3), depths, radii)
     return means2d, conics, depths, radii
 
@@ -233,9 +235,8 @@ class _ProjectCPU(torch.autograd.Function):
         arrays = [t.detach().contiguous().numpy() for t in (means, scales, quats)]
         cam = _camera(R_cw.detach().numpy(), t_cw.detach().numpy())
         fx, fy, cx, cy, width, height = intrinsics
-        log_opacity = np.log(np.maximum(255 * opacities.detach().numpy(), 1.0))
-        means2d, conics, depths, radii = project_forward(*arrays, log_opacity, cam, fx, fy, cx, cy, width, height,
-                                                         lims)
+        limits = alpha_limits(opacities.detach().numpy())  # the radius: where alpha reaches 1/255
+        means2d, conics, depths, radii = project_forward(*arrays, limits, cam, fx, fy, cx, cy, width, height, lims)
         ctx.saved = (arrays, cam, fx, fy, lims, radii)
         radii_t = torch.from_numpy(radii)
         ctx.mark_non_differentiable(radii_t)

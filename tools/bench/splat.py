@@ -88,8 +88,8 @@ def main(argv: list[str] | None = None) -> None:
     warm_s = time.perf_counter() - t0
     print(f"first call: {float(cold.stdout):.1f} s with an empty numba cache (compile), {warm_s:.1f} s from the "
           f"cache\n")
-    print("| case | target | cpu kernel, 2 threads: median (best) of 7 | 1 thread | pure torch | torch / kernel | pairs "
-          "| workspace | tracking step (pose only) |")
+    print("| case | target | cpu kernel, 2 threads: median (best) of 7 | 1 thread | pure torch | torch / kernel "
+          "| pairs | workspace | tracking step (pose only) |")
     print("|---|---|---|---|---|---|---|---|---|")
     for i, ((w, h), n) in enumerate(CASES[:1] if a.quick else CASES):
         gm, cam = scene(n, w, h)
@@ -113,8 +113,8 @@ def main(argv: list[str] | None = None) -> None:
         ratio = torch_ms / kernel_ms
         torch_txt = "not run (minutes)" if np.isnan(torch_ms) else f"{torch_ms:.0f} ms"
         ratio_txt = "" if np.isnan(ratio) else f"{ratio:.1f}x"
-        print(f"| {w}x{h}, {n // 1000}k | <= {TARGET_MS[i]} ms | {kernel_ms:.0f} ms ({best_ms:.0f}) | {one_ms:.0f} ms "
-              f"({one_ms / kernel_ms:.2f}x) | {torch_txt} | {ratio_txt} | {pairs.size / 1e6:.2f} M | "
+        print(f"| {w}x{h}, {n // 1000}k | <= {TARGET_MS[i]} ms | {kernel_ms:.0f} ms ({best_ms:.0f}) "
+              f"| {one_ms:.0f} ms ({one_ms / kernel_ms:.2f}x) | {torch_txt} | {ratio_txt} | {pairs.size / 1e6:.2f} M | "
               f"{workspace_mb:.0f} MB | {tracking_ms:.0f} ms |", flush=True)
 
 
