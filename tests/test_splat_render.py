@@ -28,9 +28,11 @@ def _render_all(gm, backend, pose_delta=None, bg=(0.2, 0.3, 0.4), cam=CAM):
     return out.color, out.depth, out.silhouette
 
 
-@pytest.mark.parametrize("isotropic", [False, True])
-def test_kernel_matches_reference_images_and_gradients(isotropic):
-    gm = _scene(12, isotropic=isotropic)
+@pytest.mark.parametrize("isotropic,saturating", [(False, False), (True, False), (False, True)])
+def test_kernel_matches_reference_images_and_gradients(isotropic, saturating):
+    """Saturating: 80 opaque Gaussians, so that a quarter of the pixels stop early and tile rows mix stopped
+    pixels with live ones that Gaussians further back still reach (the kernels skip only rows with none live)."""
+    gm = _scene(80, seed=5, opaque=True) if saturating else _scene(12, isotropic=isotropic)
     w = [torch.rand(s, dtype=torch.float64) for s in [(36, 48, 3), (36, 48), (36, 48)]]
     results = {}
     for backend in ("reference", "cpu"):
@@ -41,6 +43,8 @@ def test_kernel_matches_reference_images_and_gradients(isotropic):
         loss.backward()
         grads = [p.grad.clone() if p.grad is not None else torch.zeros_like(p) for p in gm.parameters().values()]
         results[backend] = ([o.detach() for o in outs], grads)
+    if saturating:
+        assert 0.2 < float((results["cpu"][0][2] > 1 - 1e-3).double().mean()) < 0.5
     for a, b in zip(results["reference"][0], results["cpu"][0]):
         torch.testing.assert_close(a, b, atol=1e-10, rtol=1e-9)
     for a, b in zip(results["reference"][1], results["cpu"][1]):

@@ -12,15 +12,15 @@ of tiles, the ellipse's x extent over the band of rows); lists are in depth orde
 the Gaussians are read in index order and write their slots at their depth rank, then a counting sort
 into tiles).
 
-Per tile, the loop runs over its Gaussians front to back and, inside, over the rows of the tile within
-the vertical extent of the Gaussian's alpha >= 1/255 ellipse, a row per step (testing each row's
-span against the tile cost more than the rows it skipped; two rows per step, faster where the kernels were
-first tuned, with AVX-512's 32 vector registers, were no faster with AVX2's 16). A row is 16 pixel lanes that LLVM
-vectorizes (two AVX2 vectors), the alpha test decides each pixel: every test is a select,
-not a branch, the pixel state is indexed without negative-index wrap-around (unsigned), the float32
-exponential is a polynomial (``exp_neg``; a call to expf would keep the loop scalar), and the backward
-keeps seven sums per lane and pair, added up once per pair. Same rules as ``reference.py``: the alpha
-test decides every pixel.
+Per tile, the loop runs over its Gaussians front to back and, inside, over the rows of the tile within the vertical
+extent of the Gaussian's alpha >= 1/255 ellipse, a row per step (testing each row's span against the tile cost more
+than the rows it skipped; two rows per step, faster where the kernels were first tuned, with AVX-512's 32 vector
+registers, were no faster with AVX2's 16), skipping a row whose pixels have all saturated (forward) or whose last
+contributing pair is in front of the Gaussian (backward). A row is 16 pixel lanes that LLVM vectorizes (two AVX2
+vectors), the alpha test decides each pixel: every test is a select, not a branch, the pixel state is indexed
+without negative-index wrap-around (unsigned), the float32 exponential is a polynomial (``exp_neg``; a call to expf
+would keep the loop scalar), and the backward keeps seven sums per lane and pair, added up once per pair. Same rules
+as ``reference.py``: the alpha test decides every pixel.
 """
 
 from __future__ import annotations
@@ -300,6 +300,8 @@ def rasterize_forward(means2d, conics, colors, opacities, depths, limits, offset
             for x in range(x0, x_end):
                 F[_LIVE + np.uint64((y - y0) * TILE + (x - x0))] = one
         remaining = (x_end - x0) * (y_end - y0)
+        row_live = np.zeros(TILE, np.int64)  # live pixels per row: a row with none is skipped
+        row_live[:y_end - y0] = x_end - x0
         xs = coords[x0:x0 + TILE]
         for k in range(offsets[tile], offsets[tile + 1]):
             if remaining == 0:
@@ -313,6 +315,8 @@ def rasterize_forward(means2d, conics, colors, opacities, depths, limits, offset
             cr, cg, cb, z = colors[g, 0], colors[g, 1], colors[g, 2], depths[g]
             ya, yb = _row_range(v, a, b, c, limit, y0, y_end)
             for y in range(ya, yb):
+                if row_live[y - y0] == 0:
+                    continue
                 dy = coords[y] - v
                 cdy = -half * c * dy * dy
                 bdy = b * dy
@@ -323,6 +327,7 @@ def rasterize_forward(means2d, conics, colors, opacities, depths, limits, offset
                     dx = xs[i] - u
                     stopped += _blend(F, last, p, k32, -half * a * dx * dx + cdy - bdy * dx, o, cr, cg, cb, z,
                                       alpha_max, alpha_min, t_min, one, zero)
+                row_live[y - y0] -= int(stopped)
                 remaining -= int(stopped)
         for y in range(y0, y_end):
             for x in range(x0, x_end):
@@ -411,6 +416,7 @@ def _backward(means2d, conics, colors, opacities, depths, limits, offsets, pairs
         B = np.zeros(_PLANES * _PLANE, dtype)
         acc = np.zeros(_LANE_SUMS * TILE, dtype)
         lastp = np.full(_PLANE, -1, np.int32)  # -1 outside the image: no pair reaches it
+        row_last = np.full(TILE, -1, np.int64)  # a row's last contributing pair: rows behind it are skipped
         tile_last = -1
         for y in range(y0, y_end):
             for x in range(x0, x_end):
@@ -423,6 +429,7 @@ def _backward(means2d, conics, colors, opacities, depths, limits, offsets, pairs
                 B[_G0 + p], B[_G1 + p], B[_G2 + p] = g0, g1, g2
                 B[_GD + p] = grad_depth[y, x]
                 lastp[p] = last[y, x]
+                row_last[y - y0] = max(row_last[y - y0], last[y, x])
                 tile_last = max(tile_last, last[y, x])
         out[max(tile_last + 1, offsets[tile]):offsets[tile + 1]] = zero  # pairs behind every pixel's last
         xs = coords[x0:x0 + TILE]
@@ -436,6 +443,8 @@ def _backward(means2d, conics, colors, opacities, depths, limits, offsets, pairs
             cr, cg, cb, z = colors[g, 0], colors[g, 1], colors[g, 2], depths[g]
             ya, yb = _row_range(v, a, b, c, limit, y0, y_end)
             for y in range(ya, yb):
+                if k > row_last[y - y0]:
+                    continue
                 dy = coords[y] - v
                 dy2 = dy * dy
                 cdy = -half * c * dy2
