@@ -12,15 +12,15 @@ of tiles, the ellipse's x extent over the band of rows); lists are in depth orde
 the Gaussians are read in index order and write their slots at their depth rank, then a counting sort
 into tiles).
 
-Per tile, the loop runs over its Gaussians front to back and, inside, over the rows of the tile within the vertical
-extent of the Gaussian's alpha >= 1/255 ellipse, a row per step (testing each row's span against the tile cost more
-than the rows it skipped; two rows per step, faster where the kernels were first tuned, with AVX-512's 32 vector
-registers, were no faster with AVX2's 16), skipping a row whose pixels have all saturated (forward) or whose last
-contributing pair is in front of the Gaussian (backward). A row is 16 pixel lanes that LLVM vectorizes (two AVX2
-vectors), the alpha test decides each pixel: every test is a select, not a branch, the pixel state is indexed
-without negative-index wrap-around (unsigned), the float32 exponential is a polynomial (``exp_neg``; a call to expf
-would keep the loop scalar), and the backward keeps seven sums per lane and pair, added up once per pair. Same rules
-as ``reference.py``: the alpha test decides every pixel.
+Per tile, the loop runs over its Gaussians front to back and, inside, over the blocks of the tile (two rows of one
+8-pixel half: 16 lanes that LLVM vectorizes, two AVX2 vectors) that the Gaussian's alpha >= 1/255 ellipse reaches,
+skipping a block whose pixels have all saturated (forward) or whose last contributing pair is in front of the
+Gaussian (backward). The ellipse covers ~40 % of a 16-pixel row on average: blocks take ~30 % fewer steps than the
+whole rows the kernels stepped over before (and testing each row's span against the tile cost more than the rows it
+skipped). In a block the alpha test decides each pixel: every test is a select, not a branch, the pixel state is
+indexed without negative-index wrap-around (unsigned), the float32 exponential is a polynomial (``exp_neg``; a call
+to expf would keep the loop scalar), and the backward keeps seven sums per lane and pair, added up once per pair.
+Same rules as ``reference.py``: the alpha test decides every pixel.
 """
 
 from __future__ import annotations
@@ -230,9 +230,9 @@ def _tile_bounds(tile, tiles_x, width, height):
 
 @njit(cache=True)
 def _constants(like):
-    """(0.5, ALPHA_MAX, ALPHA_MIN, T_MIN, 1) in the dtype of the array ``like``."""
-    c = np.array([0.5, ALPHA_MAX, ALPHA_MIN, T_MIN, 1.0]).astype(like.dtype)
-    return c[0], c[1], c[2], c[3], c[4]
+    """(0.5, ALPHA_MAX, ALPHA_MIN, T_MIN, 1, the pads of ``_block_span``) in the dtype of the array ``like``."""
+    c = np.array([0.5, ALPHA_MAX, ALPHA_MIN, T_MIN, 1.0, 1e-2, 1e-3]).astype(like.dtype)
+    return c[0], c[1], c[2], c[3], c[4], c[5], c[6]
 
 
 @njit(cache=True, inline="always")
@@ -244,10 +244,52 @@ def _row_range(v, a, b, c, limit, y0, y_end):
 
 
 # a tile's per-pixel state lives in one buffer of planes of 256 pixels, so that LLVM sees one array at constant
-# offsets (separate arrays each need run-time overlap checks against the others, at every row)
+# offsets (separate arrays each need run-time overlap checks against the others, at every step). A plane holds the
+# tile as its two 8-pixel wide halves, each 16 rows of 8: so two rows of a half are 16 consecutive pixels, a
+# block, the kernels' step (16 lanes, two AVX2 vectors). A Gaussian's ellipse covers on average ~40 % of a 16-pixel
+# tile row; stepping over the halves that it reaches takes ~30 % fewer steps than stepping over whole rows.
 _PLANE = TILE * TILE
-_C0, _C1, _C2, _D, _LIVE = (np.uint64(j * _PLANE) for j in range(1, 6))  # plane 0: the transmittance
-_FORWARD_PLANES = 6
+_HW = TILE // 2  # a half's width
+_BLOCK = 2 * _HW  # a block: two rows of a half, 16 pixels
+_BLOCKS = TILE // 2  # blocks per half
+_C0, _C1, _C2, _D, _LIVE, _X, _Y = (np.uint64(j * _PLANE) for j in range(1, 8))  # plane 0: the transmittance
+_FORWARD_PLANES = 8
+
+
+@njit(cache=True, inline="always")
+def _pixel(dx, dy):
+    """Position in a tile's plane of the pixel (dx, dy) from the tile's corner (see _PLANE)."""
+    return np.uint64((dx // _HW) * (TILE * _HW) + dy * _HW + dx % _HW)
+
+
+@njit(cache=True, inline="always")
+def _span_constants(a, b, c, limit, pad):
+    """A pair's constants for ``_block_span``: (1 / a, b / a, a (limit + pad), det), det = a c - b^2 (where det <= 0,
+    a degenerate conic, a_limit is huge: every block is reached)."""
+    det = a * c - b * b
+    return 1 / a, b / a, a * (limit + pad) if det > 0 else 1e30 * a, det
+
+
+@njit(cache=True, inline="always")
+def _block_span(u, dy, inv_a, b_a, a_limit, det, zero, one, pad_px):
+    """Pixel x range [xl, xr] that contains the ellipse d^T conic d <= limit + pad (``_span_constants``) in the rows
+    dy and dy + 1 from its center: its center line u - (b / a) dy at both rows, widened by the largest half width
+    over the two, sqrt(a limit - det dy^2) / a, and by pad_px. The pads keep float32 rounding from leaving out a
+    pixel that the alpha test draws."""
+    dy_widest = min(max(zero, dy), dy + one)
+    half_width = np.sqrt(max(a_limit - det * dy_widest * dy_widest, zero)) * inv_a + pad_px
+    center = u - b_a * dy
+    return min(center, center - b_a) - half_width, max(center, center - b_a) + half_width
+
+
+@njit(cache=True, inline="always")
+def _init_coordinates(P, x0, y0, dtype):
+    """Write each pixel's image coordinates into the planes _X and _Y of the tile buffer ``P``."""
+    for dy in range(TILE):
+        for dx in range(TILE):
+            p = _pixel(dx, dy)
+            P[_X + p] = dtype.type(x0 + dx)
+            P[_Y + p] = dtype.type(y0 + dy)
 
 
 @njit(cache=True, inline="always")
@@ -276,8 +318,9 @@ def _blend(F, last, p, k, power, o, cr, cg, cb, z, alpha_max, alpha_min, t_min, 
 @njit(parallel=True, cache=True, fastmath=True)
 def rasterize_forward(means2d, conics, colors, opacities, depths, limits, offsets, pairs, width, height, background):
     """-> color (H, W, 3), depth (H, W), final transmittance (H, W), last contributing pair (H, W) int32
-    (-1: none). Each Gaussian visits the rows of its alpha >= 1/255 ellipse, a row per step (``_blend`` per
-    pixel); a row is 16 vectorized lanes (every test a select, no branch)."""
+    (-1: none). Each Gaussian visits the blocks (two rows of a tile half: 16 vectorized lanes, ``_blend`` per
+    pixel, every test a select, no branch) that its alpha >= 1/255 ellipse reaches, skipping those whose pixels
+    have all saturated."""
     dtype = means2d.dtype
     tiles_x = (width + TILE - 1) // TILE
     n_tiles = offsets.shape[0] - 1
@@ -285,24 +328,23 @@ def rasterize_forward(means2d, conics, colors, opacities, depths, limits, offset
     out_depth = np.empty((height, width), dtype)
     out_t = np.empty((height, width), dtype)
     out_last = np.empty((height, width), np.int32)
-    # constants and pixel coordinates in the input's precision: float32 math stays float32
-    half, alpha_max, alpha_min, t_min, one = _constants(means2d)
+    # constants in the input's precision: float32 math stays float32
+    half, alpha_max, alpha_min, t_min, one, pad_q, pad_px = _constants(means2d)
     zero = opaque(one - one)
     one = opaque(one)
-    coords = np.arange(max(width, height) + TILE).astype(dtype)
     for tile in prange(n_tiles):
         x0, y0, x_end, y_end = _tile_bounds(tile, tiles_x, width, height)
-        # planes: transmittance, color, depth, live (1: inside the image and not yet saturated)
+        # planes: transmittance, color, depth, live (1: inside the image and not yet saturated), pixel x and y
         F = np.zeros(_FORWARD_PLANES * _PLANE, dtype)
         F[:_PLANE] = one
+        _init_coordinates(F, x0, y0, dtype)
         last = np.full(_PLANE, -1, np.int32)
+        block_live = np.zeros(2 * _BLOCKS, np.int64)  # live pixels per block (half h, block m at h * _BLOCKS + m)
         for y in range(y0, y_end):
             for x in range(x0, x_end):
-                F[_LIVE + np.uint64((y - y0) * TILE + (x - x0))] = one
+                F[_LIVE + _pixel(x - x0, y - y0)] = one
+                block_live[((x - x0) // _HW) * _BLOCKS + (y - y0) // 2] += 1
         remaining = (x_end - x0) * (y_end - y0)
-        row_live = np.zeros(TILE, np.int64)  # live pixels per row: a row with none is skipped
-        row_live[:y_end - y0] = x_end - x0
-        xs = coords[x0:x0 + TILE]
         for k in range(offsets[tile], offsets[tile + 1]):
             if remaining == 0:
                 break
@@ -314,24 +356,27 @@ def rasterize_forward(means2d, conics, colors, opacities, depths, limits, offset
             limit = limits[g]
             cr, cg, cb, z = colors[g, 0], colors[g, 1], colors[g, 2], depths[g]
             ya, yb = _row_range(v, a, b, c, limit, y0, y_end)
-            for y in range(ya, yb):
-                if row_live[y - y0] == 0:
-                    continue
-                dy = coords[y] - v
-                cdy = -half * c * dy * dy
-                bdy = b * dy
-                row = (y - y0) * TILE
-                stopped = zero  # a float count: an int64 one would narrow the vectors
-                for i in range(TILE):
-                    p = np.uint64(row + i)  # unsigned: no negative-index wrap, so LLVM vectorizes
-                    dx = xs[i] - u
-                    stopped += _blend(F, last, p, k32, -half * a * dx * dx + cdy - bdy * dx, o, cr, cg, cb, z,
-                                      alpha_max, alpha_min, t_min, one, zero)
-                row_live[y - y0] -= int(stopped)
-                remaining -= int(stopped)
+            ha, hc = -half * a, -half * c
+            inv_a, b_a, a_limit, det = _span_constants(a, b, c, limit, pad_q)
+            for m in range((ya - y0) // 2, (yb - 1 - y0) // 2 + 1):
+                xl, xr = _block_span(u, F[_Y + np.uint64(m * _BLOCK)] - v, inv_a, b_a, a_limit, det, zero, one,
+                                     pad_px)
+                for h in range(2):
+                    xh = x0 + h * _HW
+                    if block_live[h * _BLOCKS + m] == 0 or xr < xh or xl > xh + _HW - 1:
+                        continue
+                    base = np.uint64(h * (TILE * _HW) + m * _BLOCK)
+                    stopped = zero  # a float count: an int64 one would narrow the vectors
+                    for i in range(_BLOCK):
+                        p = base + np.uint64(i)  # unsigned: no negative-index wrap, so LLVM vectorizes
+                        dx, dy = F[_X + p] - u, F[_Y + p] - v
+                        stopped += _blend(F, last, p, k32, dx * (ha * dx - b * dy) + hc * dy * dy, o, cr, cg, cb,
+                                          z, alpha_max, alpha_min, t_min, one, zero)
+                    block_live[h * _BLOCKS + m] -= int(stopped)
+                    remaining -= int(stopped)
         for y in range(y0, y_end):
             for x in range(x0, x_end):
-                p = np.uint64((y - y0) * TILE + (x - x0))
+                p = _pixel(x - x0, y - y0)
                 t = F[p]
                 out_color[y, x, 0] = F[_C0 + p] + t * background[0]
                 out_color[y, x, 1] = F[_C1 + p] + t * background[1]
@@ -342,15 +387,17 @@ def rasterize_forward(means2d, conics, colors, opacities, depths, limits, offset
     return out_color, out_depth, out_t, out_last
 
 
-# the backward's planes (see rasterize_forward)
+# the backward's planes (see rasterize_forward; _X and _Y as there)
 _T, _BEHIND, _G0, _G1, _G2, _GD = (np.uint64(j * _PLANE) for j in range(6))
-_PLANES = 6
-# the pair's sums per lane of a row, in their own array (summed once per pair: a horizontal sum per row costs
-# more than the row): the opacity's gradient sum(dalpha G), then sum(dpower dy) and sum(dpower dy^2), with
-# dpower = dalpha o G (so sum(dpower) is o times the first; a lane's dx is the same in every row: these give the
-# mean's and conic's five gradients at the end), then the gradients of color and depth
-_DO, _P1, _P2, _DR, _DG, _DBL, _DZ = (np.uint64(j * TILE) for j in range(7))
-_LANE_SUMS = 7
+_PLANES = 8
+# the pair's sums per lane of a block, in their own array (summed once per pair: a horizontal sum per block costs
+# more than the block), 16 lanes per half: the opacity's gradient sum(dalpha G), then sum(dpower dy) and
+# sum(dpower dy^2), with dpower = dalpha o G (so sum(dpower) is o times the first; a lane's dx is the same in
+# every block of its half: these give the mean's and conic's five gradients at the end), then the gradients of
+# color and depth; last, each lane's pixel x
+_LANE_SLOTS = 2 * _BLOCK
+_DO, _P1, _P2, _DR, _DG, _DBL, _DZ, _XL = (np.uint64(j * _LANE_SLOTS) for j in range(8))
+_LANE_SUMS = 8
 
 
 @njit(cache=True, inline="always")
@@ -404,23 +451,26 @@ def _backward(means2d, conics, colors, opacities, depths, limits, offsets, pairs
     tiles_x = (width + TILE - 1) // TILE
     n_tiles = offsets.shape[0] - 1
     out = np.empty((pairs.shape[0], PAIR_GRADS), dtype)  # each tile fills its rows (zeros behind its last pair)
-    half, alpha_max, alpha_min, _, one = _constants(means2d)  # the backward needs no T_MIN: last[] has it
+    half, alpha_max, alpha_min, _, one, pad_q, pad_px = _constants(means2d)  # no T_MIN: last[] has it
     zero = one - one
     one = opaque(one)
-    coords = np.arange(max(width, height) + TILE).astype(dtype)
     for tile in prange(n_tiles):
         x0, y0, x_end, y_end = _tile_bounds(tile, tiles_x, width, height)
         # planes: the transmittance behind the Gaussian being undone; what is behind it (color and depth accumulated
         # back to front, background included) dotted with the output gradient, less the silhouette's gradient times
-        # the final transmittance (d silhouette / d alpha = T_final / (1 - alpha)); the color and depth gradients
+        # the final transmittance (d silhouette / d alpha = T_final / (1 - alpha)); the color and depth gradients;
+        # pixel x and y
         B = np.zeros(_PLANES * _PLANE, dtype)
-        acc = np.zeros(_LANE_SUMS * TILE, dtype)
+        _init_coordinates(B, x0, y0, dtype)
+        acc = np.zeros(_LANE_SUMS * _LANE_SLOTS, dtype)
+        for q in range(_LANE_SLOTS):
+            acc[_XL + np.uint64(q)] = dtype.type(x0 + (q // _BLOCK) * _HW + q % _HW)
         lastp = np.full(_PLANE, -1, np.int32)  # -1 outside the image: no pair reaches it
-        row_last = np.full(TILE, -1, np.int64)  # a row's last contributing pair: rows behind it are skipped
+        block_last = np.full(2 * _BLOCKS, -1, np.int64)  # a block's last contributing pair: behind it, skipped
         tile_last = -1
         for y in range(y0, y_end):
             for x in range(x0, x_end):
-                p = np.uint64((y - y0) * TILE + (x - x0))
+                p = _pixel(x - x0, y - y0)
                 t = final_t[y, x]
                 g0, g1, g2 = grad_color[y, x, 0], grad_color[y, x, 1], grad_color[y, x, 2]
                 B[_T + p] = t
@@ -429,10 +479,10 @@ def _backward(means2d, conics, colors, opacities, depths, limits, offsets, pairs
                 B[_G0 + p], B[_G1 + p], B[_G2 + p] = g0, g1, g2
                 B[_GD + p] = grad_depth[y, x]
                 lastp[p] = last[y, x]
-                row_last[y - y0] = max(row_last[y - y0], last[y, x])
+                block = ((x - x0) // _HW) * _BLOCKS + (y - y0) // 2
+                block_last[block] = max(block_last[block], last[y, x])
                 tile_last = max(tile_last, last[y, x])
         out[max(tile_last + 1, offsets[tile]):offsets[tile + 1]] = zero  # pairs behind every pixel's last
-        xs = coords[x0:x0 + TILE]
         for k in range(tile_last, offsets[tile] - 1, -1):
             g = pairs[k]
             k32 = np.int32(k)  # compared with lastp[] in int32 lanes
@@ -442,47 +492,56 @@ def _backward(means2d, conics, colors, opacities, depths, limits, offsets, pairs
             limit = limits[g]
             cr, cg, cb, z = colors[g, 0], colors[g, 1], colors[g, 2], depths[g]
             ya, yb = _row_range(v, a, b, c, limit, y0, y_end)
-            for y in range(ya, yb):
-                if k > row_last[y - y0]:
-                    continue
-                dy = coords[y] - v
-                dy2 = dy * dy
-                cdy = -half * c * dy2
-                bdy = b * dy
-                row = (y - y0) * TILE
-                for i in range(TILE):
-                    p = np.uint64(row + i)  # unsigned: no negative-index wrap, so LLVM vectorizes
-                    lane = np.uint64(i)
-                    dx = xs[i] - u
-                    r0, r1, r2, rd, ro, rp = _undo(B, lastp, p, k32, -half * a * dx * dx + cdy - bdy * dx, o, cr, cg,
-                                                   cb, z, alpha_max, alpha_min, one, zero)
-                    if color_grads:
-                        acc[_DR + lane] += r0
-                        acc[_DG + lane] += r1
-                        acc[_DBL + lane] += r2
-                    acc[_DZ + lane] += rd
-                    acc[_DO + lane] += ro
-                    acc[_P1 + lane] += rp * dy
-                    acc[_P2 + lane] += rp * dy2
+            ha, hc = -half * a, -half * c
+            inv_a, b_a, a_limit, det = _span_constants(a, b, c, limit, pad_q)
+            touched = 0  # bit h: the pair reached half h
+            for m in range((ya - y0) // 2, (yb - 1 - y0) // 2 + 1):
+                xl, xr = _block_span(u, B[_Y + np.uint64(m * _BLOCK)] - v, inv_a, b_a, a_limit, det, zero, one,
+                                     pad_px)
+                for h in range(2):
+                    xh = x0 + h * _HW
+                    if k > block_last[h * _BLOCKS + m] or xr < xh or xl > xh + _HW - 1:
+                        continue
+                    touched |= 1 << h
+                    base = np.uint64(h * (TILE * _HW) + m * _BLOCK)
+                    slots = np.uint64(h * _BLOCK)
+                    for i in range(_BLOCK):
+                        p = base + np.uint64(i)  # unsigned: no negative-index wrap, so LLVM vectorizes
+                        lane = slots + np.uint64(i)
+                        dx, dy = B[_X + p] - u, B[_Y + p] - v
+                        r0, r1, r2, rd, ro, rp = _undo(B, lastp, p, k32, dx * (ha * dx - b * dy) + hc * dy * dy, o,
+                                                       cr, cg, cb, z, alpha_max, alpha_min, one, zero)
+                        if color_grads:
+                            acc[_DR + lane] += r0
+                            acc[_DG + lane] += r1
+                            acc[_DBL + lane] += r2
+                        acc[_DZ + lane] += rd
+                        acc[_DO + lane] += ro
+                        acc[_P1 + lane] += rp * dy
+                        acc[_P2 + lane] += rp * dy * dy
             # power = -0.5 (a dx^2 + c dy^2) - b dx dy, dx = px - u: d/du = dpower (a dx + b dy), d/dv = dpower
             # (b dx + c dy), d/da = -dpower dx^2 / 2, d/db = -dpower dx dy, d/dc = -dpower dy^2 / 2
-            # the lane sums -> the pair's (one loop of 16 lanes: LLVM sums each in a vector, emptying acc for the next)
+            # the lane sums -> the pair's (a loop of 16 lanes per half touched: LLVM sums each in a vector, emptying
+            # acc for the next)
             s_dx = s_dx2 = s_dy = s_dxdy = s_dy2 = s_r = s_g = s_b = s_o = s_z = zero
-            for i in range(TILE):
-                lane = np.uint64(i)
-                dx = xs[lane] - u
-                s_dx += acc[_DO + lane] * dx
-                s_dx2 += acc[_DO + lane] * dx * dx
-                s_dy += acc[_P1 + lane]
-                s_dxdy += acc[_P1 + lane] * dx
-                s_dy2 += acc[_P2 + lane]
-                s_r += acc[_DR + lane]
-                s_g += acc[_DG + lane]
-                s_b += acc[_DBL + lane]
-                s_o += acc[_DO + lane]
-                s_z += acc[_DZ + lane]
-                for q in (_DO, _P1, _P2, _DR, _DG, _DBL, _DZ):
-                    acc[q + lane] = zero
+            for h in range(2):
+                if not touched & (1 << h):
+                    continue
+                for i in range(_BLOCK):
+                    lane = np.uint64(h * _BLOCK + i)
+                    dx = acc[_XL + lane] - u
+                    s_dx += acc[_DO + lane] * dx
+                    s_dx2 += acc[_DO + lane] * dx * dx
+                    s_dy += acc[_P1 + lane]
+                    s_dxdy += acc[_P1 + lane] * dx
+                    s_dy2 += acc[_P2 + lane]
+                    s_r += acc[_DR + lane]
+                    s_g += acc[_DG + lane]
+                    s_b += acc[_DBL + lane]
+                    s_o += acc[_DO + lane]
+                    s_z += acc[_DZ + lane]
+                    for q in (_DO, _P1, _P2, _DR, _DG, _DBL, _DZ):
+                        acc[q + lane] = zero
             s_dx, s_dx2 = o * s_dx, o * s_dx2  # sum(dpower dx), sum(dpower dx^2)
             out[k, 0], out[k, 1] = a * s_dx + b * s_dy, b * s_dx + c * s_dy
             out[k, 2], out[k, 3], out[k, 4] = -half * s_dx2, -s_dxdy, -half * s_dy2
