@@ -110,6 +110,17 @@ def test_nan_attributes_and_bad_scales_are_clear_errors():
         GaussianMap.create(torch.zeros(1, 3), torch.tensor([0.1]), torch.zeros(1, 3), torch.tensor([1.0]))
 
 
+def test_a_float32_tile_listing_more_gaussians_than_its_kernels_count_exactly_is_a_clear_error(monkeypatch):
+    from onboard.splat import cpu_kernel
+
+    gm = _scene(12, dtype=torch.float32)
+    monkeypatch.setattr(cpu_kernel, "MAX_TILE_PAIRS_FLOAT32", 4)  # a stand-in for 2^24: 12 Gaussians in one tile
+    with pytest.raises(ValueError, match="the float32 kernels take at most 3"):
+        render(gm, CAM, torch.eye(4))
+    monkeypatch.setattr(cpu_kernel, "MAX_TILE_PAIRS_FLOAT32", 2 ** 24)
+    assert float(render(gm, CAM, torch.eye(4)).silhouette.detach().max()) > 0
+
+
 def test_fitting_gaussians_to_a_rendered_target_raises_psnr():
     torch.manual_seed(0)
     target_map = _scene(30, seed=1, dtype=torch.float32)

@@ -14,13 +14,14 @@ into tiles).
 
 Per tile, the loop runs over its Gaussians front to back and, inside, over the blocks of the tile (two rows of one
 8-pixel half: 16 lanes that LLVM vectorizes, two AVX2 vectors) that the Gaussian's alpha >= 1/255 ellipse reaches,
-skipping a block whose pixels have all saturated (forward) or whose last contributing pair is in front of the
-Gaussian (backward). The ellipse covers ~40 % of a 16-pixel row on average: blocks take ~30 % fewer steps than the
-whole rows the kernels stepped over before (and testing each row's span against the tile cost more than the rows it
-skipped). In a block the alpha test decides each pixel: every test is a select, not a branch, the pixel state is
-indexed without negative-index wrap-around (unsigned), the float32 exponential is a polynomial (``exp_neg``; a call
-to expf would keep the loop scalar), and the backward keeps seven sums per lane and pair, added up once per pair.
-Same rules as ``reference.py``: the alpha test decides every pixel.
+skipping a block whose pixels have all saturated, in front of the Gaussian (both kernels: each pixel's stop, the
+pair before which it saturated, is a plane of the tile's state and the forward's output). The ellipse covers ~40 %
+of a 16-pixel row on average: blocks take ~30 % fewer steps than the whole rows the kernels stepped over before (and
+testing each row's span against the tile cost more than the rows it skipped). In a block the alpha test decides each
+pixel: every test is a select, not a branch, the pixel state is indexed without negative-index wrap-around
+(unsigned), the float32 exponential is a polynomial (``exp_neg``; a call to expf would keep the loop scalar), and
+the backward keeps seven sums per lane and pair, added up once per pair. Same rules as ``reference.py``: the alpha
+test decides every pixel.
 """
 
 from __future__ import annotations
@@ -36,6 +37,7 @@ ALPHA_MAX = 0.99
 ALPHA_MIN = 1.0 / 255.0
 T_MIN = 1e-4
 PAIR_GRADS = 10  # du, dv, da, db, dc, dr, dg, db, dopacity, ddepth
+MAX_TILE_PAIRS_FLOAT32 = 2 ** 24  # the kernels hold a pair's place in its tile's list as a float: exact below
 
 
 # exp(x) for x <= 0 in the kernels. float64 (gradcheck, the reference comparison) calls np.exp; float32 uses
@@ -252,7 +254,7 @@ _PLANE = TILE * TILE
 _HW = TILE // 2  # a half's width
 _BLOCK = 2 * _HW  # a block: two rows of a half, 16 pixels
 _BLOCKS = TILE // 2  # blocks per half
-_C0, _C1, _C2, _D, _LIVE, _X, _Y = (np.uint64(j * _PLANE) for j in range(1, 8))  # plane 0: the transmittance
+_C0, _C1, _C2, _D, _STOP, _X, _Y = (np.uint64(j * _PLANE) for j in range(1, 8))  # plane 0: the transmittance
 _FORWARD_PLANES = 8
 
 
@@ -293,14 +295,15 @@ def _init_coordinates(P, x0, y0, dtype):
 
 
 @njit(cache=True, inline="always")
-def _blend(F, last, p, k, power, o, cr, cg, cb, z, alpha_max, alpha_min, t_min, one, zero):
-    """Blend pair ``k`` into pixel ``p`` of the forward's tile buffer ``F`` -> 1 when the pixel saturates here (it
-    stops before this Gaussian), else 0. ``one`` and ``zero`` are ``opaque``: every store is unconditional."""
+def _blend(F, p, k, power, o, cr, cg, cb, z, alpha_max, alpha_min, t_min, one, zero):
+    """Blend pair ``k`` (its place in the tile's list, as a float) into pixel ``p`` of the forward's tile buffer ``F``
+    -> 1 when the pixel saturates here (it stops before this Gaussian: k becomes its stop), else 0. ``one`` and
+    ``zero`` are ``opaque``: every store is unconditional."""
     alpha = min(alpha_max, o * exp_neg(power))
     t = F[p]
-    live = F[_LIVE + p]
+    stop_at = F[_STOP + p]
     test_t = t * (one - alpha)
-    hit = (live > zero) & (power <= zero) & (alpha >= alpha_min)
+    hit = (k < stop_at) & (power <= zero) & (alpha >= alpha_min)
     stop = hit & (test_t < t_min)
     use = hit & (test_t >= t_min)
     alpha_used = alpha if use else zero
@@ -310,15 +313,15 @@ def _blend(F, last, p, k, power, o, cr, cg, cb, z, alpha_max, alpha_min, t_min, 
     F[_C2 + p] += w * cb
     F[_D + p] += w * z
     F[p] = t * (one - alpha_used)
-    last[p] = max(last[p], k if use else np.int32(-1))  # k rises from pair to pair
-    F[_LIVE + p] = live * (zero if stop else one)
+    F[_STOP + p] = stop_at - (stop_at - k) * (one if stop else zero)
     return one if stop else zero
 
 
 @njit(parallel=True, cache=True, fastmath=True)
 def rasterize_forward(means2d, conics, colors, opacities, depths, limits, offsets, pairs, width, height, background):
-    """-> color (H, W, 3), depth (H, W), final transmittance (H, W), last contributing pair (H, W) int32
-    (-1: none). Each Gaussian visits the blocks (two rows of a tile half: 16 vectorized lanes, ``_blend`` per
+    """-> color (H, W, 3), depth (H, W), final transmittance (H, W), stop (H, W) int32: the pair before which the
+    pixel saturated (the tile's end, ``offsets[tile + 1]``, where it did not). Only pairs before a pixel's stop
+    reach it, and among them all that pass the alpha test. Each Gaussian visits the blocks (two rows of a tile half: 16 vectorized lanes, ``_blend`` per
     pixel, every test a select, no branch) that its alpha >= 1/255 ellipse reaches, skipping those whose pixels
     have all saturated."""
     dtype = means2d.dtype
@@ -327,29 +330,31 @@ def rasterize_forward(means2d, conics, colors, opacities, depths, limits, offset
     out_color = np.empty((height, width, 3), dtype)
     out_depth = np.empty((height, width), dtype)
     out_t = np.empty((height, width), dtype)
-    out_last = np.empty((height, width), np.int32)
+    out_stop = np.empty((height, width), np.int32)
     # constants in the input's precision: float32 math stays float32
     half, alpha_max, alpha_min, t_min, one, pad_q, pad_px = _constants(means2d)
     zero = opaque(one - one)
     one = opaque(one)
     for tile in prange(n_tiles):
         x0, y0, x_end, y_end = _tile_bounds(tile, tiles_x, width, height)
-        # planes: transmittance, color, depth, live (1: inside the image and not yet saturated), pixel x and y
+        # planes: transmittance, color, depth, stop (the pair count where not saturated; -1 outside the image: the
+        # places of pairs in the tile's list, as floats, exact below 2^24), pixel x and y
+        first, count = offsets[tile], offsets[tile + 1] - offsets[tile]
         F = np.zeros(_FORWARD_PLANES * _PLANE, dtype)
         F[:_PLANE] = one
+        F[_STOP:_STOP + _PLANE] = -one
         _init_coordinates(F, x0, y0, dtype)
-        last = np.full(_PLANE, -1, np.int32)
         block_live = np.zeros(2 * _BLOCKS, np.int64)  # live pixels per block (half h, block m at h * _BLOCKS + m)
         for y in range(y0, y_end):
             for x in range(x0, x_end):
-                F[_LIVE + _pixel(x - x0, y - y0)] = one
+                F[_STOP + _pixel(x - x0, y - y0)] = dtype.type(count)
                 block_live[((x - x0) // _HW) * _BLOCKS + (y - y0) // 2] += 1
         remaining = (x_end - x0) * (y_end - y0)
-        for k in range(offsets[tile], offsets[tile + 1]):
+        for k in range(first, first + count):
             if remaining == 0:
                 break
             g = pairs[k]
-            k32 = np.int32(k)  # the lanes' pair index in int32, as last[] (int64 lanes take twice the vectors)
+            kf = dtype.type(k - first)  # the pair's place, a float as the stop plane (int64 lanes: twice the vectors)
             u, v = means2d[g, 0], means2d[g, 1]
             a, b, c = conics[g, 0], conics[g, 1], conics[g, 2]
             o = opacities[g]
@@ -370,8 +375,8 @@ def rasterize_forward(means2d, conics, colors, opacities, depths, limits, offset
                     for i in range(_BLOCK):
                         p = base + np.uint64(i)  # unsigned: no negative-index wrap, so LLVM vectorizes
                         dx, dy = F[_X + p] - u, F[_Y + p] - v
-                        stopped += _blend(F, last, p, k32, dx * (ha * dx - b * dy) + hc * dy * dy, o, cr, cg, cb,
-                                          z, alpha_max, alpha_min, t_min, one, zero)
+                        stopped += _blend(F, p, kf, dx * (ha * dx - b * dy) + hc * dy * dy, o, cr, cg, cb, z,
+                                          alpha_max, alpha_min, t_min, one, zero)
                     block_live[h * _BLOCKS + m] -= int(stopped)
                     remaining -= int(stopped)
         for y in range(y0, y_end):
@@ -383,13 +388,14 @@ def rasterize_forward(means2d, conics, colors, opacities, depths, limits, offset
                 out_color[y, x, 2] = F[_C2 + p] + t * background[2]
                 out_depth[y, x] = F[_D + p]
                 out_t[y, x] = t
-                out_last[y, x] = last[p]
-    return out_color, out_depth, out_t, out_last
+                out_stop[y, x] = first + int(F[_STOP + p])
+    return out_color, out_depth, out_t, out_stop
 
 
 # the backward's planes (see rasterize_forward; _X and _Y as there)
-_T, _BEHIND, _G0, _G1, _G2, _GD = (np.uint64(j * _PLANE) for j in range(6))
-_PLANES = 8
+_T, _BEHIND, _G0, _G1, _G2 = (np.uint64(j * _PLANE) for j in range(5))
+_GD = np.uint64(8 * _PLANE)  # planes 5 to 7: the stop, x and y planes, as the forward's
+_PLANES = 9
 # the pair's sums per lane of a block, in their own array (summed once per pair: a horizontal sum per block costs
 # more than the block), 16 lanes per half: the opacity's gradient sum(dalpha G), then sum(dpower dy) and
 # sum(dpower dy^2), with dpower = dalpha o G (so sum(dpower) is o times the first; a lane's dx is the same in
@@ -401,13 +407,13 @@ _LANE_SUMS = 8
 
 
 @njit(cache=True, inline="always")
-def _undo(B, lastp, p, k, power, o, cr, cg, cb, z, alpha_max, alpha_min, one, zero):
+def _undo(B, p, k, power, o, cr, cg, cb, z, alpha_max, alpha_min, one, zero):
     """Undo pair ``k`` at pixel ``p`` of the backward's tile buffer ``B`` (back to front) -> its weight times the
     color and depth gradients (4), dalpha G, dalpha o G (dpower)."""
     G = exp_neg(power)
     raw = o * G
     alpha = min(alpha_max, raw)
-    hit = (k <= lastp[p]) & (power <= zero) & (alpha >= alpha_min)
+    hit = (k < B[_STOP + p]) & (power <= zero) & (alpha >= alpha_min)
     inv = one / (one - alpha)
     t_after = B[_T + p]
     t_before = t_after * inv  # transmittance before this Gaussian
@@ -425,33 +431,33 @@ def _undo(B, lastp, p, k, power, o, cr, cg, cb, z, alpha_max, alpha_min, one, ze
 
 @njit(parallel=True, cache=True, fastmath=True, error_model="numpy")
 def rasterize_backward(means2d, conics, colors, opacities, depths, limits, offsets, pairs, width, height,
-                       background, final_t, last, grad_color, grad_depth, grad_silhouette):
+                       background, final_t, stop, grad_color, grad_depth, grad_silhouette):
     """Gradient of each (tile, Gaussian) pair -> (P, 10): du, dv, da, db, dc, dcolor (3), dopacity, ddepth.
     Back to front over the rows each Gaussian reached in the forward, 16 lanes a row as in the forward (``_undo``
     per pixel)."""
     return _backward(means2d, conics, colors, opacities, depths, limits, offsets, pairs, width, height, background,
-                     final_t, last, grad_color, grad_depth, grad_silhouette, True)
+                     final_t, stop, grad_color, grad_depth, grad_silhouette, True)
 
 
 @njit(parallel=True, cache=True, fastmath=True, error_model="numpy")
 def rasterize_backward_without_colors(means2d, conics, colors, opacities, depths, limits, offsets, pairs, width,
-                                      height, background, final_t, last, grad_color, grad_depth, grad_silhouette):
+                                      height, background, final_t, stop, grad_color, grad_depth, grad_silhouette):
     """``rasterize_backward`` without the colors' gradients (their slots 0), for a render whose colors need none
     (pose-only tracking): 3 of the 7 lane sums fewer, the backward 7-14 % faster."""
     return _backward(means2d, conics, colors, opacities, depths, limits, offsets, pairs, width, height, background,
-                     final_t, last, grad_color, grad_depth, grad_silhouette, False)
+                     final_t, stop, grad_color, grad_depth, grad_silhouette, False)
 
 
 # numpy's error model: 1 / x without a branch. Inlined into the two entries above with color_grads a constant,
 # so that each compiles its own loop without the branch (a run-time flag in the loop kept LLVM from vectorizing it)
 @njit(cache=True, inline="always", fastmath=True, error_model="numpy")
 def _backward(means2d, conics, colors, opacities, depths, limits, offsets, pairs, width, height, background,
-              final_t, last, grad_color, grad_depth, grad_silhouette, color_grads):
+              final_t, stop, grad_color, grad_depth, grad_silhouette, color_grads):
     dtype = means2d.dtype
     tiles_x = (width + TILE - 1) // TILE
     n_tiles = offsets.shape[0] - 1
     out = np.empty((pairs.shape[0], PAIR_GRADS), dtype)  # each tile fills its rows (zeros behind its last pair)
-    half, alpha_max, alpha_min, _, one, pad_q, pad_px = _constants(means2d)  # no T_MIN: last[] has it
+    half, alpha_max, alpha_min, _, one, pad_q, pad_px = _constants(means2d)  # no T_MIN: stop has it
     zero = one - one
     one = opaque(one)
     for tile in prange(n_tiles):
@@ -459,14 +465,15 @@ def _backward(means2d, conics, colors, opacities, depths, limits, offsets, pairs
         # planes: the transmittance behind the Gaussian being undone; what is behind it (color and depth accumulated
         # back to front, background included) dotted with the output gradient, less the silhouette's gradient times
         # the final transmittance (d silhouette / d alpha = T_final / (1 - alpha)); the color and depth gradients;
-        # pixel x and y
+        # pixel x and y; stop (-1 outside the image: no pair reaches it)
+        first = offsets[tile]
         B = np.zeros(_PLANES * _PLANE, dtype)
+        B[_STOP:_STOP + _PLANE] = -one
         _init_coordinates(B, x0, y0, dtype)
         acc = np.zeros(_LANE_SUMS * _LANE_SLOTS, dtype)
         for q in range(_LANE_SLOTS):
             acc[_XL + np.uint64(q)] = dtype.type(x0 + (q // _BLOCK) * _HW + q % _HW)
-        lastp = np.full(_PLANE, -1, np.int32)  # -1 outside the image: no pair reaches it
-        block_last = np.full(2 * _BLOCKS, -1, np.int64)  # a block's last contributing pair: behind it, skipped
+        block_last = np.full(2 * _BLOCKS, -1, np.int64)  # the last pair before a block's stops: behind it, skipped
         tile_last = -1
         for y in range(y0, y_end):
             for x in range(x0, x_end):
@@ -478,14 +485,14 @@ def _backward(means2d, conics, colors, opacities, depths, limits, offsets, pairs
                                       - grad_silhouette[y, x])
                 B[_G0 + p], B[_G1 + p], B[_G2 + p] = g0, g1, g2
                 B[_GD + p] = grad_depth[y, x]
-                lastp[p] = last[y, x]
+                B[_STOP + p] = dtype.type(stop[y, x] - first)
                 block = ((x - x0) // _HW) * _BLOCKS + (y - y0) // 2
-                block_last[block] = max(block_last[block], last[y, x])
-                tile_last = max(tile_last, last[y, x])
-        out[max(tile_last + 1, offsets[tile]):offsets[tile + 1]] = zero  # pairs behind every pixel's last
+                block_last[block] = max(block_last[block], stop[y, x] - 1)
+                tile_last = max(tile_last, stop[y, x] - 1)
+        out[max(tile_last + 1, offsets[tile]):offsets[tile + 1]] = zero  # pairs behind every pixel's stop
         for k in range(tile_last, offsets[tile] - 1, -1):
             g = pairs[k]
-            k32 = np.int32(k)  # compared with lastp[] in int32 lanes
+            kf = dtype.type(k - first)  # compared with the stop plane
             u, v = means2d[g, 0], means2d[g, 1]
             a, b, c = conics[g, 0], conics[g, 1], conics[g, 2]
             o = opacities[g]
@@ -509,8 +516,8 @@ def _backward(means2d, conics, colors, opacities, depths, limits, offsets, pairs
                         p = base + np.uint64(i)  # unsigned: no negative-index wrap, so LLVM vectorizes
                         lane = slots + np.uint64(i)
                         dx, dy = B[_X + p] - u, B[_Y + p] - v
-                        r0, r1, r2, rd, ro, rp = _undo(B, lastp, p, k32, dx * (ha * dx - b * dy) + hc * dy * dy, o,
-                                                       cr, cg, cb, z, alpha_max, alpha_min, one, zero)
+                        r0, r1, r2, rd, ro, rp = _undo(B, p, kf, dx * (ha * dx - b * dy) + hc * dy * dy, o, cr, cg,
+                                                       cb, z, alpha_max, alpha_min, one, zero)
                         if color_grads:
                             acc[_DR + lane] += r0
                             acc[_DG + lane] += r1

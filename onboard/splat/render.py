@@ -62,20 +62,23 @@ class _RasterizeCPU(torch.autograd.Function):
         arrays.append(cpu_kernel.alpha_limits(arrays[3]))
         offsets, pairs = cpu_kernel.bin_gaussians(arrays[0], arrays[1], arrays[5], radii_np, order, width, height,
                                                   numba.get_num_threads())
+        if arrays[0].dtype == np.float32 and np.diff(offsets).max(initial=0) >= cpu_kernel.MAX_TILE_PAIRS_FLOAT32:
+            raise ValueError(f"a tile lists {np.diff(offsets).max()} Gaussians; the float32 kernels take at most "
+                             f"{cpu_kernel.MAX_TILE_PAIRS_FLOAT32 - 1} (render the map in float64)")
         bg = background.detach().numpy().astype(arrays[0].dtype)
-        color, depth, final_t, last = cpu_kernel.rasterize_forward(*arrays, offsets, pairs, width, height, bg)
-        ctx.saved = (arrays, offsets, pairs, bg, final_t, last, width, height)
+        color, depth, final_t, stop = cpu_kernel.rasterize_forward(*arrays, offsets, pairs, width, height, bg)
+        ctx.saved = (arrays, offsets, pairs, bg, final_t, stop, width, height)
         silhouette = 1 - final_t
         return torch.from_numpy(color), torch.from_numpy(depth), torch.from_numpy(silhouette)
 
     @staticmethod
     def backward(ctx, grad_color, grad_depth, grad_silhouette):
-        arrays, offsets, pairs, bg, final_t, last, width, height = ctx.saved
+        arrays, offsets, pairs, bg, final_t, stop, width, height = ctx.saved
         dtype = arrays[0].dtype
         grads = [g.contiguous().numpy().astype(dtype, copy=False) for g in (grad_color, grad_depth, grad_silhouette)]
         color_grads = ctx.needs_input_grad[2]  # pose-only tracking: the colors need none
         backward = cpu_kernel.rasterize_backward if color_grads else cpu_kernel.rasterize_backward_without_colors
-        per_pair = backward(*arrays, offsets, pairs, width, height, bg, final_t, last, *grads)
+        per_pair = backward(*arrays, offsets, pairs, width, height, bg, final_t, stop, *grads)
         per_gaussian = [torch.from_numpy(g) for g in
                         cpu_kernel.reduce_pairs(per_pair, pairs, arrays[0].shape[0], numba.get_num_threads())]
         if not color_grads:
