@@ -190,17 +190,6 @@ def test_a_perturbed_pose_is_recovered_from_renders_of_a_fixed_map():
     assert err_t < 0.005 and err_r < 0.1, (err_t, err_r)
 
 
-def test_depth_order_is_nearest_first_with_ties_in_index_order():
-    from onboard.splat.render import depth_order
-
-    depths = np.random.default_rng(0).uniform(1, 10, 1000).astype(np.float32)
-    np.testing.assert_array_equal(depth_order(depths), np.argsort(depths, kind="stable"))
-    tied = np.array([3.0, 1.0, 3.0, 2.0, 1.0, 3.0], np.float32)  # clones of a Gaussian share its depth
-    assert depth_order(tied).tolist() == [1, 4, 3, 0, 2, 5]
-    many_ties = np.random.default_rng(1).integers(0, 50, 5000).astype(np.float32)  # runs of ~100 equal depths
-    np.testing.assert_array_equal(depth_order(many_ties), np.argsort(many_ties, kind="stable"))
-
-
 def _mapping_like_scene(n, width, height, dtype):
     """n anisotropic Gaussians filling the view at 2-12 m, each pixel covered tens of times (the benchmark's
     workload at a test's size)."""

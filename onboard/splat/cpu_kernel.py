@@ -107,26 +107,6 @@ def opaque(typingctx, x):
     return x(x), codegen
 
 
-@njit(cache=True)
-def order_ties_by_index(order, ranked):
-    """In place: within each run of equal values of ``ranked`` (the keys in ``order``'s order), sort ``order``
-    ascending (insertion sort: the runs are short), so that a fast unstable sort ends as a stable one."""
-    i = 0
-    n = order.shape[0]
-    while i < n:
-        j = i + 1
-        while j < n and ranked[j] == ranked[i]:
-            j += 1
-        for k in range(i + 1, j):
-            value = order[k]
-            m = k - 1
-            while m >= i and order[m] > value:
-                order[m + 1] = order[m]
-                m -= 1
-            order[m + 1] = value
-        i = j
-
-
 def alpha_limits(opacities: np.ndarray) -> np.ndarray:
     """(N,) opacities -> (N,) 2 ln(255 o), in their dtype: alpha = o exp(-d^T conic d / 2) reaches 1/255 where
     d^T conic d <= limit (0 where o <= 1/255: such a Gaussian is never drawn). Taken once per render for the kernels

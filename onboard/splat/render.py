@@ -22,6 +22,7 @@ import torch
 from . import cpu_kernel
 from ..geometry.camera import PinholeIntrinsics
 from .cpu_projection import project_cpu
+from .cpu_sort import depth_order
 from .gaussians import GaussianMap
 from .projection import Projected, project
 from .reference import rasterize_reference
@@ -40,15 +41,6 @@ class RenderOutput:
     means2d: torch.Tensor
     radii: torch.Tensor
     visible: torch.Tensor
-
-
-def depth_order(depths: np.ndarray) -> np.ndarray:
-    """(N,) -> (N,) int64 indices, nearest first; equal depths in index order (as a stable sort, the reference's
-    rule). numpy's default sort, ~6x faster than its stable one at 200k, then each run of equal depths (a float32
-    map of 20k Gaussians has a few) is put in index order."""
-    order = np.argsort(depths).astype(np.int64)
-    cpu_kernel.order_ties_by_index(order, depths[order])
-    return order
 
 
 class _RasterizeCPU(torch.autograd.Function):
