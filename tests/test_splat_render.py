@@ -10,6 +10,7 @@ from onboard.geometry.camera import PinholeIntrinsics
 from onboard.splat import GaussianMap, render
 
 CAM = PinholeIntrinsics(60.0, 60.0, 23.5, 17.5, 48, 36)  # 3 x 3 tiles, the last ones partial
+ODD_CAM = PinholeIntrinsics(60.0, 60.0, 22.0, 18.0, 45, 37)  # the last tiles 13 x 5 pixels
 
 
 def _scene(n=6, seed=0, isotropic=False, dtype=torch.float64, opaque=False):
@@ -28,17 +29,20 @@ def _render_all(gm, backend, pose_delta=None, bg=(0.2, 0.3, 0.4), cam=CAM):
     return out.color, out.depth, out.silhouette
 
 
-@pytest.mark.parametrize("isotropic,saturating", [(False, False), (True, False), (False, True)])
-def test_kernel_matches_reference_images_and_gradients(isotropic, saturating):
-    """Saturating: 80 opaque Gaussians, so that a quarter of the pixels stop early and tile rows mix stopped
-    pixels with live ones that Gaussians further back still reach (the kernels skip only rows with none live)."""
+@pytest.mark.parametrize("isotropic,saturating,cam", [(False, False, CAM), (True, False, CAM), (False, True, CAM),
+                                                      (False, True, ODD_CAM)])
+def test_kernel_matches_reference_images_and_gradients(isotropic, saturating, cam):
+    """Saturating: 80 opaque Gaussians, so that a quarter of the pixels stop early and tile blocks mix stopped
+    pixels with live ones that Gaussians further back still reach (the kernels skip only blocks with none live).
+    ODD_CAM: the last tiles partial in both directions, their right halves 5 pixels wide."""
     gm = _scene(80, seed=5, opaque=True) if saturating else _scene(12, isotropic=isotropic)
-    w = [torch.rand(s, dtype=torch.float64) for s in [(36, 48, 3), (36, 48), (36, 48)]]
+    w = [torch.rand(s, dtype=torch.float64) for s in [(cam.height, cam.width, 3), (cam.height, cam.width),
+                                                       (cam.height, cam.width)]]
     results = {}
     for backend in ("reference", "cpu"):
         for p in gm.parameters().values():
             p.grad = None
-        outs = _render_all(gm, backend)
+        outs = _render_all(gm, backend, cam=cam)
         loss = sum((o * wi).sum() for o, wi in zip(outs, w))
         loss.backward()
         grads = [p.grad.clone() if p.grad is not None else torch.zeros_like(p) for p in gm.parameters().values()]

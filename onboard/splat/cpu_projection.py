@@ -4,13 +4,15 @@ Same EWA formulas, clamps, dilation and radii as ``projection.project`` (the tor
 reference backend's projection and this one's test oracle). The camera's rotation and translation are
 inputs, so the pose gradient leaves through torch (``camera_from_world`` and ``se3_exp``).
 
-Each kernel is a loop over Gaussians that LLVM vectorizes (4 Gaussians per AVX2 vector), run in chunks on
-prange's threads: per Gaussian only scalars and tuples (an array allocated per Gaussian would cost more than
-the arithmetic), every test a select, the camera as scalars hoisted out of the loop, arrays read through flat
-unsigned indices (no negative-index wrap, so the accesses are affine) and the log of the radius taken by numpy
-beforehand. LLVM gives up on a loop whose memory accesses need more than 16 run-time checks (its default), and
-these read 4-7 arrays at 2-4 offsets each: ``_VECTORIZE_OPTIONS`` raises the limits at import, before anything
-compiles (it affects only whether a loop gets a vectorized version, never what a loop computes).
+Each kernel is a loop over Gaussians written for LLVM to vectorize (4 Gaussians per AVX2 vector; on the AMD EPYC of
+late 2026-12-16 LLVM's cost model vectorizes the forward and leaves the backward scalar, ~8 ms at 200k Gaussians,
+with its outputs in rows or planes alike), run in chunks on prange's threads: per Gaussian only scalars and tuples
+(an array allocated per Gaussian would cost more than the arithmetic), every test a select, the camera as scalars
+hoisted out of the loop, arrays read through flat unsigned indices (no negative-index wrap, so the accesses are
+affine) and the log of the radius taken by numpy beforehand. LLVM gives up on a loop whose memory accesses need more
+than 16 run-time checks (its default), and these read 4-7 arrays at 2-4 offsets each: ``_VECTORIZE_OPTIONS`` raises
+the limits at import, before anything compiles (it affects only whether a loop gets a vectorized version, never what
+a loop computes).
 """
 
 from __future__ import annotations
