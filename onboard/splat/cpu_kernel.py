@@ -423,7 +423,7 @@ def rasterize_backward(means2d, conics, colors, opacities, depths, limits, offse
 def rasterize_backward_without_colors(means2d, conics, colors, opacities, depths, limits, offsets, pairs, width,
                                       height, background, final_t, stop, grad_color, grad_depth, grad_silhouette):
     """``rasterize_backward`` without the colors' gradients (their slots 0), for a render whose colors need none
-    (pose-only tracking): 3 of the 7 lane sums fewer, the backward 7-14 % faster."""
+    (pose-only tracking): 3 of the 7 lane sums fewer, the backward 1-15 % faster (blocks, AVX2)."""
     return _backward(means2d, conics, colors, opacities, depths, limits, offsets, pairs, width, height, background,
                      final_t, stop, grad_color, grad_depth, grad_silhouette, False)
 
