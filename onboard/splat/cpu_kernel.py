@@ -301,9 +301,9 @@ def _blend(F, p, k, power, o, cr, cg, cb, z, alpha_max, alpha_min, t_min, one, z
 def rasterize_forward(means2d, conics, colors, opacities, depths, limits, offsets, pairs, width, height, background):
     """-> color (H, W, 3), depth (H, W), final transmittance (H, W), stop (H, W) int32: the pair before which the
     pixel saturated (the tile's end, ``offsets[tile + 1]``, where it did not). Only pairs before a pixel's stop
-    reach it, and among them all that pass the alpha test. Each Gaussian visits the blocks (two rows of a tile half: 16 vectorized lanes, ``_blend`` per
-    pixel, every test a select, no branch) that its alpha >= 1/255 ellipse reaches, skipping those whose pixels
-    have all saturated."""
+    reach it, and among them all that pass the alpha test. Each Gaussian visits the blocks (two rows of a tile
+    half: 16 vectorized lanes, ``_blend`` per pixel, every test a select, no branch) that its alpha >= 1/255
+    ellipse reaches, skipping those whose pixels have all saturated."""
     dtype = means2d.dtype
     tiles_x = (width + TILE - 1) // TILE
     n_tiles = offsets.shape[0] - 1
@@ -383,7 +383,7 @@ _PLANES = 9
 # color and depth; last, each lane's pixel x
 _LANE_SLOTS = 2 * _BLOCK
 _DO, _P1, _P2, _DR, _DG, _DBL, _DZ, _XL = (np.uint64(j * _LANE_SLOTS) for j in range(8))
-_LANE_SUMS = 8
+_ACC_ROWS = 8  # the seven sums and the lanes' x
 
 
 @njit(cache=True, inline="always")
@@ -413,8 +413,8 @@ def _undo(B, p, k, power, o, cr, cg, cb, z, alpha_max, alpha_min, one, zero):
 def rasterize_backward(means2d, conics, colors, opacities, depths, limits, offsets, pairs, width, height,
                        background, final_t, stop, grad_color, grad_depth, grad_silhouette):
     """Gradient of each (tile, Gaussian) pair -> (P, 10): du, dv, da, db, dc, dcolor (3), dopacity, ddepth.
-    Back to front over the rows each Gaussian reached in the forward, 16 lanes a row as in the forward (``_undo``
-    per pixel)."""
+    Back to front over the blocks each Gaussian reached in the forward, 16 lanes a block as in the forward
+    (``_undo`` per pixel), skipping those whose pixels all stopped in front of it."""
     return _backward(means2d, conics, colors, opacities, depths, limits, offsets, pairs, width, height, background,
                      final_t, stop, grad_color, grad_depth, grad_silhouette, True)
 
@@ -450,7 +450,7 @@ def _backward(means2d, conics, colors, opacities, depths, limits, offsets, pairs
         B = np.zeros(_PLANES * _PLANE, dtype)
         B[_STOP:_STOP + _PLANE] = -one
         _init_coordinates(B, x0, y0, dtype)
-        acc = np.zeros(_LANE_SUMS * _LANE_SLOTS, dtype)
+        acc = np.zeros(_ACC_ROWS * _LANE_SLOTS, dtype)
         for q in range(_LANE_SLOTS):
             acc[_XL + np.uint64(q)] = dtype.type(x0 + (q // _BLOCK) * _HW + q % _HW)
         block_last = np.full(2 * _BLOCKS, -1, np.int64)  # the last pair before a block's stops: behind it, skipped
