@@ -1,8 +1,10 @@
 """The CPU kernel's own helpers: the exponential of its vectorised rows and the binning of Gaussians into tiles."""
 import numba
 import numpy as np
+import pytest
 
-from onboard.splat.cpu_kernel import TILE, alpha_limits, bin_gaussians, exp_neg, opaque
+from onboard.splat.cpu_kernel import (TILE, _TILE_COST, _tile_parts, alpha_limits, bin_gaussians, exp_neg, opaque,
+                                      rasterize_backward, rasterize_forward)
 
 
 @numba.njit(fastmath=True)
@@ -90,3 +92,36 @@ def test_binning_lists_exactly_the_tiles_the_alpha_ellipse_enters_in_depth_order
                 assert (a * fx * fx + 2 * b * fx * fy + c * fy * fy).min() <= limit + 1e-3, (tile, g)
     assert len(expected) > 200
     assert expected <= listed
+
+
+def test_tile_parts_give_the_threads_equal_work_under_an_empty_sky():
+    """All pairs in the last 10 of 100 tiles (Gaussians in the lower part of the view only): each part gets its
+    share of the work (pairs plus a fixed cost per tile) to within one tile, not its share of the tiles."""
+    counts = np.zeros(100, np.int64)
+    counts[90:] = 1000
+    offsets = np.concatenate([[0], np.cumsum(counts)])
+    for parts in (1, 2, 3):
+        bounds = _tile_parts(offsets, parts)
+        assert bounds[0] == 0 and bounds[-1] == 100 and np.all(np.diff(bounds) >= 0)
+        work = np.array([offsets[b] - offsets[a] + _TILE_COST * (b - a) for a, b in zip(bounds[:-1], bounds[1:])])
+        assert np.all(np.abs(work - work.sum() / parts) <= 1000 + _TILE_COST), (parts, work)
+    assert _tile_parts(np.zeros(5, np.int64), 2).tolist() == [0, 2, 4]  # no pairs: the tiles alone
+
+
+@pytest.mark.parametrize("parts", [1, 2, 3, 7])
+def test_kernels_give_the_same_images_and_gradients_whatever_the_split_of_tiles_among_threads(parts):
+    width, height, n = 70, 53, 300
+    means2d, conics, opacities, radii, depths = _random_screen_gaussians(n, width, height, seed=4)
+    limits = alpha_limits(opacities)
+    offsets, pairs = bin_gaussians(means2d, conics, limits, radii, np.argsort(depths, kind="stable"), width, height, 2)
+    colors = np.random.default_rng(5).random((n, 3))
+    rng = np.random.default_rng(6)
+    grads = rng.random((height, width, 3)), rng.random((height, width)), rng.random((height, width))
+    background = np.array([0.1, 0.2, 0.3])
+    args = (means2d, conics, colors, opacities, depths, limits, offsets, pairs, width, height, background)
+    one = rasterize_forward(*args, 1)
+    split = rasterize_forward(*args, parts)
+    for a, b in zip(one, split):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(rasterize_backward(*args, one[2], one[3], *grads, 1),
+                                  rasterize_backward(*args, split[2], split[3], *grads, parts))

@@ -5,6 +5,8 @@ the wheel (no compiler toolchain on the drone, nothing to build at install), run
 float32 (speed) and float64 (gradcheck), and ``prange`` over tiles gives multi-threading without
 write races: every pixel belongs to one tile, and the backward writes each tile's gradient of a
 Gaussian into that (tile, Gaussian) pair's own slot, summed per Gaussian afterwards (no atomics).
+Each thread takes a run of consecutive tiles with an equal share of the pairs (``_tile_parts``), not of
+the tiles: under an empty sky equal numbers of tiles left one thread idle.
 
 Binning: 16x16 tiles; a Gaussian is listed in every tile of its box (``radii``) that the ellipse where
 its alpha reaches 1/255 enters (exact for each opacity and orientation, and tighter than the box: per row
@@ -202,6 +204,31 @@ def bin_gaussians(means2d, conics, limits, radii, order, width, height, parts):
     return offsets, pairs
 
 
+_TILE_COST = 4  # a tile's own work (its state set up, its pixels written out) in pairs' worth
+
+
+@njit(cache=True)
+def _tile_parts(offsets, parts):
+    """(parts + 1,) tile bounds: ``parts`` runs of consecutive tiles (row-major), each with about the same work,
+    counted as its pairs plus _TILE_COST per tile. Equal numbers of tiles would leave a thread idle under an
+    empty sky (Gaussians in the lower part of the view only: 2 threads were 1.05x one)."""
+    n_tiles = offsets.shape[0] - 1
+    total = offsets[n_tiles] + _TILE_COST * n_tiles
+    bounds = np.empty(parts + 1, np.int64)
+    bounds[0], bounds[parts] = 0, n_tiles
+    tile = 0
+    for part in range(1, parts):
+        share = total * part // parts
+        while tile < n_tiles and offsets[tile] + _TILE_COST * tile < share:
+            tile += 1
+        # the bound nearest to the share: this tile's start, or the one before it
+        if tile > bounds[part - 1] and share - offsets[tile - 1] - _TILE_COST * (tile - 1) < \
+                offsets[tile] + _TILE_COST * tile - share:
+            tile -= 1
+        bounds[part] = tile
+    return bounds
+
+
 @njit(cache=True, inline="always")
 def _tile_bounds(tile, tiles_x, width, height):
     """Pixel bounds of a tile: (x0, y0, x_end, y_end), the ends clipped to the image."""
@@ -298,7 +325,8 @@ def _blend(F, p, k, power, o, cr, cg, cb, z, alpha_max, alpha_min, t_min, one, z
 
 
 @njit(parallel=True, cache=True, fastmath=True)
-def rasterize_forward(means2d, conics, colors, opacities, depths, limits, offsets, pairs, width, height, background):
+def rasterize_forward(means2d, conics, colors, opacities, depths, limits, offsets, pairs, width, height, background,
+                      parts):
     """-> color (H, W, 3), depth (H, W), final transmittance (H, W), stop (H, W) int32: the pair before which the
     pixel saturated (the tile's end, ``offsets[tile + 1]``, where it did not). Only pairs before a pixel's stop
     reach it, and among them all that pass the alpha test. Each Gaussian visits the blocks (two rows of a tile
@@ -315,60 +343,62 @@ def rasterize_forward(means2d, conics, colors, opacities, depths, limits, offset
     half, alpha_max, alpha_min, t_min, one, pad_q, pad_px = _constants(means2d)
     zero = opaque(one - one)
     one = opaque(one)
-    for tile in prange(n_tiles):
-        x0, y0, x_end, y_end = _tile_bounds(tile, tiles_x, width, height)
-        # planes: transmittance, color, depth, stop (the pair count where not saturated; -1 outside the image: the
-        # places of pairs in the tile's list, as floats, exact below 2^24), pixel x and y
-        first, count = offsets[tile], offsets[tile + 1] - offsets[tile]
-        F = np.zeros(_FORWARD_PLANES * _PLANE, dtype)
-        F[:_PLANE] = one
-        F[_STOP:_STOP + _PLANE] = -one
-        _init_coordinates(F, x0, y0, dtype)
-        block_live = np.zeros(2 * _BLOCKS, np.int64)  # live pixels per block (half h, block m at h * _BLOCKS + m)
-        for y in range(y0, y_end):
-            for x in range(x0, x_end):
-                F[_STOP + _pixel(x - x0, y - y0)] = dtype.type(count)
-                block_live[((x - x0) // _HW) * _BLOCKS + (y - y0) // 2] += 1
-        remaining = (x_end - x0) * (y_end - y0)
-        for k in range(first, first + count):
-            if remaining == 0:
-                break
-            g = pairs[k]
-            kf = dtype.type(k - first)  # the pair's place, a float as the stop plane (int64 lanes: twice the vectors)
-            u, v = means2d[g, 0], means2d[g, 1]
-            a, b, c = conics[g, 0], conics[g, 1], conics[g, 2]
-            o = opacities[g]
-            limit = limits[g]
-            cr, cg, cb, z = colors[g, 0], colors[g, 1], colors[g, 2], depths[g]
-            ya, yb = _row_range(v, a, b, c, limit, y0, y_end)
-            ha, hc = -half * a, -half * c
-            inv_a, b_a, a_limit, det = _span_constants(a, b, c, limit, pad_q)
-            for m in range((ya - y0) // 2, (yb - 1 - y0) // 2 + 1):
-                xl, xr = _block_span(u, F[_Y + np.uint64(m * _BLOCK)] - v, inv_a, b_a, a_limit, det, zero, one,
-                                     pad_px)
-                for h in range(2):
-                    xh = x0 + h * _HW
-                    if block_live[h * _BLOCKS + m] == 0 or xr < xh or xl > xh + _HW - 1:
-                        continue
-                    base = np.uint64(h * (TILE * _HW) + m * _BLOCK)
-                    stopped = zero  # a float count: an int64 one would narrow the vectors
-                    for i in range(_BLOCK):
-                        p = base + np.uint64(i)  # unsigned: no negative-index wrap, so LLVM vectorizes
-                        dx, dy = F[_X + p] - u, F[_Y + p] - v
-                        stopped += _blend(F, p, kf, dx * (ha * dx - b * dy) + hc * dy * dy, o, cr, cg, cb, z,
-                                          alpha_max, alpha_min, t_min, one, zero)
-                    block_live[h * _BLOCKS + m] -= int(stopped)
-                    remaining -= int(stopped)
-        for y in range(y0, y_end):
-            for x in range(x0, x_end):
-                p = _pixel(x - x0, y - y0)
-                t = F[p]
-                out_color[y, x, 0] = F[_C0 + p] + t * background[0]
-                out_color[y, x, 1] = F[_C1 + p] + t * background[1]
-                out_color[y, x, 2] = F[_C2 + p] + t * background[2]
-                out_depth[y, x] = F[_D + p]
-                out_t[y, x] = t
-                out_stop[y, x] = first + int(F[_STOP + p])
+    bounds = _tile_parts(offsets, parts)
+    for part in prange(bounds.shape[0] - 1):  # a thread's run of tiles
+        for tile in range(bounds[part], bounds[part + 1]):
+            x0, y0, x_end, y_end = _tile_bounds(tile, tiles_x, width, height)
+            # planes: transmittance, color, depth, stop (the pair count where not saturated; -1 outside the image: the
+            # places of pairs in the tile's list, as floats, exact below 2^24), pixel x and y
+            first, count = offsets[tile], offsets[tile + 1] - offsets[tile]
+            F = np.zeros(_FORWARD_PLANES * _PLANE, dtype)
+            F[:_PLANE] = one
+            F[_STOP:_STOP + _PLANE] = -one
+            _init_coordinates(F, x0, y0, dtype)
+            block_live = np.zeros(2 * _BLOCKS, np.int64)  # live pixels per block (half h, block m at h * _BLOCKS + m)
+            for y in range(y0, y_end):
+                for x in range(x0, x_end):
+                    F[_STOP + _pixel(x - x0, y - y0)] = dtype.type(count)
+                    block_live[((x - x0) // _HW) * _BLOCKS + (y - y0) // 2] += 1
+            remaining = (x_end - x0) * (y_end - y0)
+            for k in range(first, first + count):
+                if remaining == 0:
+                    break
+                g = pairs[k]
+                kf = dtype.type(k - first)  # its place, a float as the stop plane (int64 lanes: twice the vectors)
+                u, v = means2d[g, 0], means2d[g, 1]
+                a, b, c = conics[g, 0], conics[g, 1], conics[g, 2]
+                o = opacities[g]
+                limit = limits[g]
+                cr, cg, cb, z = colors[g, 0], colors[g, 1], colors[g, 2], depths[g]
+                ya, yb = _row_range(v, a, b, c, limit, y0, y_end)
+                ha, hc = -half * a, -half * c
+                inv_a, b_a, a_limit, det = _span_constants(a, b, c, limit, pad_q)
+                for m in range((ya - y0) // 2, (yb - 1 - y0) // 2 + 1):
+                    xl, xr = _block_span(u, F[_Y + np.uint64(m * _BLOCK)] - v, inv_a, b_a, a_limit, det, zero, one,
+                                         pad_px)
+                    for h in range(2):
+                        xh = x0 + h * _HW
+                        if block_live[h * _BLOCKS + m] == 0 or xr < xh or xl > xh + _HW - 1:
+                            continue
+                        base = np.uint64(h * (TILE * _HW) + m * _BLOCK)
+                        stopped = zero  # a float count: an int64 one would narrow the vectors
+                        for i in range(_BLOCK):
+                            p = base + np.uint64(i)  # unsigned: no negative-index wrap, so LLVM vectorizes
+                            dx, dy = F[_X + p] - u, F[_Y + p] - v
+                            stopped += _blend(F, p, kf, dx * (ha * dx - b * dy) + hc * dy * dy, o, cr, cg, cb, z,
+                                              alpha_max, alpha_min, t_min, one, zero)
+                        block_live[h * _BLOCKS + m] -= int(stopped)
+                        remaining -= int(stopped)
+            for y in range(y0, y_end):
+                for x in range(x0, x_end):
+                    p = _pixel(x - x0, y - y0)
+                    t = F[p]
+                    out_color[y, x, 0] = F[_C0 + p] + t * background[0]
+                    out_color[y, x, 1] = F[_C1 + p] + t * background[1]
+                    out_color[y, x, 2] = F[_C2 + p] + t * background[2]
+                    out_depth[y, x] = F[_D + p]
+                    out_t[y, x] = t
+                    out_stop[y, x] = first + int(F[_STOP + p])
     return out_color, out_depth, out_t, out_stop
 
 
@@ -411,28 +441,29 @@ def _undo(B, p, k, power, o, cr, cg, cb, z, alpha_max, alpha_min, one, zero):
 
 @njit(parallel=True, cache=True, fastmath=True, error_model="numpy")
 def rasterize_backward(means2d, conics, colors, opacities, depths, limits, offsets, pairs, width, height,
-                       background, final_t, stop, grad_color, grad_depth, grad_silhouette):
+                       background, final_t, stop, grad_color, grad_depth, grad_silhouette, parts):
     """Gradient of each (tile, Gaussian) pair -> (P, 10): du, dv, da, db, dc, dcolor (3), dopacity, ddepth.
     Back to front over the blocks each Gaussian reached in the forward, 16 lanes a block as in the forward
     (``_undo`` per pixel), skipping those whose pixels all stopped in front of it."""
     return _backward(means2d, conics, colors, opacities, depths, limits, offsets, pairs, width, height, background,
-                     final_t, stop, grad_color, grad_depth, grad_silhouette, True)
+                     final_t, stop, grad_color, grad_depth, grad_silhouette, parts, True)
 
 
 @njit(parallel=True, cache=True, fastmath=True, error_model="numpy")
 def rasterize_backward_without_colors(means2d, conics, colors, opacities, depths, limits, offsets, pairs, width,
-                                      height, background, final_t, stop, grad_color, grad_depth, grad_silhouette):
+                                      height, background, final_t, stop, grad_color, grad_depth, grad_silhouette,
+                                      parts):
     """``rasterize_backward`` without the colors' gradients (their slots 0), for a render whose colors need none
     (pose-only tracking): 3 of the 7 lane sums fewer, the backward 1-15 % faster (blocks, AVX2)."""
     return _backward(means2d, conics, colors, opacities, depths, limits, offsets, pairs, width, height, background,
-                     final_t, stop, grad_color, grad_depth, grad_silhouette, False)
+                     final_t, stop, grad_color, grad_depth, grad_silhouette, parts, False)
 
 
 # numpy's error model: 1 / x without a branch. Inlined into the two entries above with color_grads a constant,
 # so that each compiles its own loop without the branch (a run-time flag in the loop kept LLVM from vectorizing it)
 @njit(cache=True, inline="always", fastmath=True, error_model="numpy")
 def _backward(means2d, conics, colors, opacities, depths, limits, offsets, pairs, width, height, background,
-              final_t, stop, grad_color, grad_depth, grad_silhouette, color_grads):
+              final_t, stop, grad_color, grad_depth, grad_silhouette, parts, color_grads):
     dtype = means2d.dtype
     tiles_x = (width + TILE - 1) // TILE
     n_tiles = offsets.shape[0] - 1
@@ -440,99 +471,101 @@ def _backward(means2d, conics, colors, opacities, depths, limits, offsets, pairs
     half, alpha_max, alpha_min, _, one, pad_q, pad_px = _constants(means2d)  # no T_MIN: stop has it
     zero = one - one
     one = opaque(one)
-    for tile in prange(n_tiles):
-        x0, y0, x_end, y_end = _tile_bounds(tile, tiles_x, width, height)
-        # planes: the transmittance behind the Gaussian being undone; what is behind it (color and depth accumulated
-        # back to front, background included) dotted with the output gradient, less the silhouette's gradient times
-        # the final transmittance (d silhouette / d alpha = T_final / (1 - alpha)); the color and depth gradients;
-        # pixel x and y; stop (-1 outside the image: no pair reaches it)
-        first = offsets[tile]
-        B = np.zeros(_PLANES * _PLANE, dtype)
-        B[_STOP:_STOP + _PLANE] = -one
-        _init_coordinates(B, x0, y0, dtype)
-        acc = np.zeros(_ACC_ROWS * _LANE_SLOTS, dtype)
-        for q in range(_LANE_SLOTS):
-            acc[_XL + np.uint64(q)] = dtype.type(x0 + (q // _BLOCK) * _HW + q % _HW)
-        block_last = np.full(2 * _BLOCKS, -1, np.int64)  # the last pair before a block's stops: behind it, skipped
-        tile_last = -1
-        for y in range(y0, y_end):
-            for x in range(x0, x_end):
-                p = _pixel(x - x0, y - y0)
-                t = final_t[y, x]
-                g0, g1, g2 = grad_color[y, x, 0], grad_color[y, x, 1], grad_color[y, x, 2]
-                B[_T + p] = t
-                B[_BEHIND + p] = t * (g0 * background[0] + g1 * background[1] + g2 * background[2]
-                                      - grad_silhouette[y, x])
-                B[_G0 + p], B[_G1 + p], B[_G2 + p] = g0, g1, g2
-                B[_GD + p] = grad_depth[y, x]
-                B[_STOP + p] = dtype.type(stop[y, x] - first)
-                block = ((x - x0) // _HW) * _BLOCKS + (y - y0) // 2
-                block_last[block] = max(block_last[block], stop[y, x] - 1)
-                tile_last = max(tile_last, stop[y, x] - 1)
-        out[max(tile_last + 1, offsets[tile]):offsets[tile + 1]] = zero  # pairs behind every pixel's stop
-        for k in range(tile_last, offsets[tile] - 1, -1):
-            g = pairs[k]
-            kf = dtype.type(k - first)  # compared with the stop plane
-            u, v = means2d[g, 0], means2d[g, 1]
-            a, b, c = conics[g, 0], conics[g, 1], conics[g, 2]
-            o = opacities[g]
-            limit = limits[g]
-            cr, cg, cb, z = colors[g, 0], colors[g, 1], colors[g, 2], depths[g]
-            ya, yb = _row_range(v, a, b, c, limit, y0, y_end)
-            ha, hc = -half * a, -half * c
-            inv_a, b_a, a_limit, det = _span_constants(a, b, c, limit, pad_q)
-            touched = 0  # bit h: the pair reached half h
-            for m in range((ya - y0) // 2, (yb - 1 - y0) // 2 + 1):
-                xl, xr = _block_span(u, B[_Y + np.uint64(m * _BLOCK)] - v, inv_a, b_a, a_limit, det, zero, one,
-                                     pad_px)
+    bounds = _tile_parts(offsets, parts)
+    for part in prange(bounds.shape[0] - 1):  # a thread's run of tiles
+        for tile in range(bounds[part], bounds[part + 1]):
+            x0, y0, x_end, y_end = _tile_bounds(tile, tiles_x, width, height)
+            # planes: the transmittance behind the Gaussian being undone; what is behind it (color and depth accumulated
+            # back to front, background included) dotted with the output gradient, less the silhouette's gradient times
+            # the final transmittance (d silhouette / d alpha = T_final / (1 - alpha)); the color and depth gradients;
+            # pixel x and y; stop (-1 outside the image: no pair reaches it)
+            first = offsets[tile]
+            B = np.zeros(_PLANES * _PLANE, dtype)
+            B[_STOP:_STOP + _PLANE] = -one
+            _init_coordinates(B, x0, y0, dtype)
+            acc = np.zeros(_ACC_ROWS * _LANE_SLOTS, dtype)
+            for q in range(_LANE_SLOTS):
+                acc[_XL + np.uint64(q)] = dtype.type(x0 + (q // _BLOCK) * _HW + q % _HW)
+            block_last = np.full(2 * _BLOCKS, -1, np.int64)  # the last pair before a block's stops: behind it, skipped
+            tile_last = -1
+            for y in range(y0, y_end):
+                for x in range(x0, x_end):
+                    p = _pixel(x - x0, y - y0)
+                    t = final_t[y, x]
+                    g0, g1, g2 = grad_color[y, x, 0], grad_color[y, x, 1], grad_color[y, x, 2]
+                    B[_T + p] = t
+                    B[_BEHIND + p] = t * (g0 * background[0] + g1 * background[1] + g2 * background[2]
+                                          - grad_silhouette[y, x])
+                    B[_G0 + p], B[_G1 + p], B[_G2 + p] = g0, g1, g2
+                    B[_GD + p] = grad_depth[y, x]
+                    B[_STOP + p] = dtype.type(stop[y, x] - first)
+                    block = ((x - x0) // _HW) * _BLOCKS + (y - y0) // 2
+                    block_last[block] = max(block_last[block], stop[y, x] - 1)
+                    tile_last = max(tile_last, stop[y, x] - 1)
+            out[max(tile_last + 1, offsets[tile]):offsets[tile + 1]] = zero  # pairs behind every pixel's stop
+            for k in range(tile_last, offsets[tile] - 1, -1):
+                g = pairs[k]
+                kf = dtype.type(k - first)  # compared with the stop plane
+                u, v = means2d[g, 0], means2d[g, 1]
+                a, b, c = conics[g, 0], conics[g, 1], conics[g, 2]
+                o = opacities[g]
+                limit = limits[g]
+                cr, cg, cb, z = colors[g, 0], colors[g, 1], colors[g, 2], depths[g]
+                ya, yb = _row_range(v, a, b, c, limit, y0, y_end)
+                ha, hc = -half * a, -half * c
+                inv_a, b_a, a_limit, det = _span_constants(a, b, c, limit, pad_q)
+                touched = 0  # bit h: the pair reached half h
+                for m in range((ya - y0) // 2, (yb - 1 - y0) // 2 + 1):
+                    xl, xr = _block_span(u, B[_Y + np.uint64(m * _BLOCK)] - v, inv_a, b_a, a_limit, det, zero, one,
+                                         pad_px)
+                    for h in range(2):
+                        xh = x0 + h * _HW
+                        if k > block_last[h * _BLOCKS + m] or xr < xh or xl > xh + _HW - 1:
+                            continue
+                        touched |= 1 << h
+                        base = np.uint64(h * (TILE * _HW) + m * _BLOCK)
+                        slots = np.uint64(h * _BLOCK)
+                        for i in range(_BLOCK):
+                            p = base + np.uint64(i)  # unsigned: no negative-index wrap, so LLVM vectorizes
+                            lane = slots + np.uint64(i)
+                            dx, dy = B[_X + p] - u, B[_Y + p] - v
+                            r0, r1, r2, rd, ro, rp = _undo(B, p, kf, dx * (ha * dx - b * dy) + hc * dy * dy, o, cr, cg,
+                                                           cb, z, alpha_max, alpha_min, one, zero)
+                            if color_grads:
+                                acc[_DR + lane] += r0
+                                acc[_DG + lane] += r1
+                                acc[_DBL + lane] += r2
+                            acc[_DZ + lane] += rd
+                            acc[_DO + lane] += ro
+                            acc[_P1 + lane] += rp * dy
+                            acc[_P2 + lane] += rp * dy * dy
+                # power = -0.5 (a dx^2 + c dy^2) - b dx dy, dx = px - u: d/du = dpower (a dx + b dy), d/dv = dpower
+                # (b dx + c dy), d/da = -dpower dx^2 / 2, d/db = -dpower dx dy, d/dc = -dpower dy^2 / 2
+                # the lane sums -> the pair's (a loop of 16 lanes per half touched: LLVM sums each in a vector, emptying
+                # acc for the next)
+                s_dx = s_dx2 = s_dy = s_dxdy = s_dy2 = s_r = s_g = s_b = s_o = s_z = zero
                 for h in range(2):
-                    xh = x0 + h * _HW
-                    if k > block_last[h * _BLOCKS + m] or xr < xh or xl > xh + _HW - 1:
+                    if not touched & (1 << h):
                         continue
-                    touched |= 1 << h
-                    base = np.uint64(h * (TILE * _HW) + m * _BLOCK)
-                    slots = np.uint64(h * _BLOCK)
                     for i in range(_BLOCK):
-                        p = base + np.uint64(i)  # unsigned: no negative-index wrap, so LLVM vectorizes
-                        lane = slots + np.uint64(i)
-                        dx, dy = B[_X + p] - u, B[_Y + p] - v
-                        r0, r1, r2, rd, ro, rp = _undo(B, p, kf, dx * (ha * dx - b * dy) + hc * dy * dy, o, cr, cg,
-                                                       cb, z, alpha_max, alpha_min, one, zero)
-                        if color_grads:
-                            acc[_DR + lane] += r0
-                            acc[_DG + lane] += r1
-                            acc[_DBL + lane] += r2
-                        acc[_DZ + lane] += rd
-                        acc[_DO + lane] += ro
-                        acc[_P1 + lane] += rp * dy
-                        acc[_P2 + lane] += rp * dy * dy
-            # power = -0.5 (a dx^2 + c dy^2) - b dx dy, dx = px - u: d/du = dpower (a dx + b dy), d/dv = dpower
-            # (b dx + c dy), d/da = -dpower dx^2 / 2, d/db = -dpower dx dy, d/dc = -dpower dy^2 / 2
-            # the lane sums -> the pair's (a loop of 16 lanes per half touched: LLVM sums each in a vector, emptying
-            # acc for the next)
-            s_dx = s_dx2 = s_dy = s_dxdy = s_dy2 = s_r = s_g = s_b = s_o = s_z = zero
-            for h in range(2):
-                if not touched & (1 << h):
-                    continue
-                for i in range(_BLOCK):
-                    lane = np.uint64(h * _BLOCK + i)
-                    dx = acc[_XL + lane] - u
-                    s_dx += acc[_DO + lane] * dx
-                    s_dx2 += acc[_DO + lane] * dx * dx
-                    s_dy += acc[_P1 + lane]
-                    s_dxdy += acc[_P1 + lane] * dx
-                    s_dy2 += acc[_P2 + lane]
-                    s_r += acc[_DR + lane]
-                    s_g += acc[_DG + lane]
-                    s_b += acc[_DBL + lane]
-                    s_o += acc[_DO + lane]
-                    s_z += acc[_DZ + lane]
-                    for q in (_DO, _P1, _P2, _DR, _DG, _DBL, _DZ):
-                        acc[q + lane] = zero
-            s_dx, s_dx2 = o * s_dx, o * s_dx2  # sum(dpower dx), sum(dpower dx^2)
-            out[k, 0], out[k, 1] = a * s_dx + b * s_dy, b * s_dx + c * s_dy
-            out[k, 2], out[k, 3], out[k, 4] = -half * s_dx2, -s_dxdy, -half * s_dy2
-            out[k, 5], out[k, 6], out[k, 7], out[k, 8], out[k, 9] = s_r, s_g, s_b, s_o, s_z  # color, opacity, depth
+                        lane = np.uint64(h * _BLOCK + i)
+                        dx = acc[_XL + lane] - u
+                        s_dx += acc[_DO + lane] * dx
+                        s_dx2 += acc[_DO + lane] * dx * dx
+                        s_dy += acc[_P1 + lane]
+                        s_dxdy += acc[_P1 + lane] * dx
+                        s_dy2 += acc[_P2 + lane]
+                        s_r += acc[_DR + lane]
+                        s_g += acc[_DG + lane]
+                        s_b += acc[_DBL + lane]
+                        s_o += acc[_DO + lane]
+                        s_z += acc[_DZ + lane]
+                        for q in (_DO, _P1, _P2, _DR, _DG, _DBL, _DZ):
+                            acc[q + lane] = zero
+                s_dx, s_dx2 = o * s_dx, o * s_dx2  # sum(dpower dx), sum(dpower dx^2)
+                out[k, 0], out[k, 1] = a * s_dx + b * s_dy, b * s_dx + c * s_dy
+                out[k, 2], out[k, 3], out[k, 4] = -half * s_dx2, -s_dxdy, -half * s_dy2
+                out[k, 5], out[k, 6], out[k, 7], out[k, 8], out[k, 9] = s_r, s_g, s_b, s_o, s_z  # color, opacity, depth
     return out
 
 

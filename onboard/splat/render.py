@@ -58,7 +58,8 @@ class _RasterizeCPU(torch.autograd.Function):
             raise ValueError(f"a tile lists {np.diff(offsets).max()} Gaussians; the float32 kernels take at most "
                              f"{cpu_kernel.MAX_TILE_PAIRS_FLOAT32 - 1} (render the map in float64)")
         bg = background.detach().numpy().astype(arrays[0].dtype)
-        color, depth, final_t, stop = cpu_kernel.rasterize_forward(*arrays, offsets, pairs, width, height, bg)
+        color, depth, final_t, stop = cpu_kernel.rasterize_forward(*arrays, offsets, pairs, width, height, bg,
+                                                                   numba.get_num_threads())
         ctx.saved = (arrays, offsets, pairs, bg, final_t, stop, width, height)
         silhouette = 1 - final_t
         return torch.from_numpy(color), torch.from_numpy(depth), torch.from_numpy(silhouette)
@@ -70,7 +71,7 @@ class _RasterizeCPU(torch.autograd.Function):
         grads = [g.contiguous().numpy().astype(dtype, copy=False) for g in (grad_color, grad_depth, grad_silhouette)]
         color_grads = ctx.needs_input_grad[2]  # pose-only tracking: the colors need none
         backward = cpu_kernel.rasterize_backward if color_grads else cpu_kernel.rasterize_backward_without_colors
-        per_pair = backward(*arrays, offsets, pairs, width, height, bg, final_t, stop, *grads)
+        per_pair = backward(*arrays, offsets, pairs, width, height, bg, final_t, stop, *grads, numba.get_num_threads())
         per_gaussian = [torch.from_numpy(g) for g in
                         cpu_kernel.reduce_pairs(per_pair, pairs, arrays[0].shape[0], numba.get_num_threads())]
         if not color_grads:
