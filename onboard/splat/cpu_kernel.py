@@ -292,6 +292,26 @@ def _block_span(u, dy, inv_a, b_a, a_limit, det, zero, one, pad_px):
 
 
 @njit(cache=True, inline="always")
+def _pair(g, means2d, conics, colors, opacities, depths, limits, y0, y_end, half, pad_q):
+    """Gaussian ``g``'s attributes and its constants in a tile with rows y0 .. y_end - 1, as one flat tuple (numba's
+    parallel analysis rejects nested ones here): u, v, a, b, c, opacity, r, g, b, depth, its rows ya, yb
+    (``_row_range``), -a / 2, -c / 2 and the four ``_span_constants``."""
+    u, v = means2d[g, 0], means2d[g, 1]
+    a, b, c = conics[g, 0], conics[g, 1], conics[g, 2]
+    limit = limits[g]
+    ya, yb = _row_range(v, a, b, c, limit, y0, y_end)
+    inv_a, b_a, a_limit, det = _span_constants(a, b, c, limit, pad_q)
+    return (u, v, a, b, c, opacities[g], colors[g, 0], colors[g, 1], colors[g, 2], depths[g], ya, yb, -half * a,
+            -half * c, inv_a, b_a, a_limit, det)
+
+
+@njit(cache=True, inline="always")
+def _block(dx, dy):
+    """Index of the block (half h, block m at h * _BLOCKS + m) holding the pixel (dx, dy) from the tile's corner."""
+    return (dx // _HW) * _BLOCKS + dy // 2
+
+
+@njit(cache=True, inline="always")
 def _init_coordinates(P, x0, y0, dtype):
     """Write each pixel's image coordinates into the planes _X and _Y of the tile buffer ``P``."""
     for dy in range(TILE):
@@ -358,21 +378,15 @@ def rasterize_forward(means2d, conics, colors, opacities, depths, limits, offset
             for y in range(y0, y_end):
                 for x in range(x0, x_end):
                     F[_STOP + _pixel(x - x0, y - y0)] = dtype.type(count)
-                    block_live[((x - x0) // _HW) * _BLOCKS + (y - y0) // 2] += 1
+                    block_live[_block(x - x0, y - y0)] += 1
             remaining = (x_end - x0) * (y_end - y0)
             for k in range(first, first + count):
                 if remaining == 0:
                     break
                 g = pairs[k]
                 kf = dtype.type(k - first)  # its place, a float as the stop plane (int64 lanes: twice the vectors)
-                u, v = means2d[g, 0], means2d[g, 1]
-                a, b, c = conics[g, 0], conics[g, 1], conics[g, 2]
-                o = opacities[g]
-                limit = limits[g]
-                cr, cg, cb, z = colors[g, 0], colors[g, 1], colors[g, 2], depths[g]
-                ya, yb = _row_range(v, a, b, c, limit, y0, y_end)
-                ha, hc = -half * a, -half * c
-                inv_a, b_a, a_limit, det = _span_constants(a, b, c, limit, pad_q)
+                u, v, a, b, c, o, cr, cg, cb, z, ya, yb, ha, hc, inv_a, b_a, a_limit, det = _pair(
+                    g, means2d, conics, colors, opacities, depths, limits, y0, y_end, half, pad_q)
                 for m in range((ya - y0) // 2, (yb - 1 - y0) // 2 + 1):
                     xl, xr = _block_span(u, F[_Y + np.uint64(m * _BLOCK)] - v, inv_a, b_a, a_limit, det, zero, one,
                                          pad_px)
@@ -499,21 +513,15 @@ def _backward(means2d, conics, colors, opacities, depths, limits, offsets, pairs
                     B[_G0 + p], B[_G1 + p], B[_G2 + p] = g0, g1, g2
                     B[_GD + p] = grad_depth[y, x]
                     B[_STOP + p] = dtype.type(stop[y, x] - first)
-                    block = ((x - x0) // _HW) * _BLOCKS + (y - y0) // 2
+                    block = _block(x - x0, y - y0)
                     block_last[block] = max(block_last[block], stop[y, x] - 1)
                     tile_last = max(tile_last, stop[y, x] - 1)
             out[max(tile_last + 1, offsets[tile]):offsets[tile + 1]] = zero  # pairs behind every pixel's stop
             for k in range(tile_last, offsets[tile] - 1, -1):
                 g = pairs[k]
                 kf = dtype.type(k - first)  # compared with the stop plane
-                u, v = means2d[g, 0], means2d[g, 1]
-                a, b, c = conics[g, 0], conics[g, 1], conics[g, 2]
-                o = opacities[g]
-                limit = limits[g]
-                cr, cg, cb, z = colors[g, 0], colors[g, 1], colors[g, 2], depths[g]
-                ya, yb = _row_range(v, a, b, c, limit, y0, y_end)
-                ha, hc = -half * a, -half * c
-                inv_a, b_a, a_limit, det = _span_constants(a, b, c, limit, pad_q)
+                u, v, a, b, c, o, cr, cg, cb, z, ya, yb, ha, hc, inv_a, b_a, a_limit, det = _pair(
+                    g, means2d, conics, colors, opacities, depths, limits, y0, y_end, half, pad_q)
                 touched = 0  # bit h: the pair reached half h
                 for m in range((ya - y0) // 2, (yb - 1 - y0) // 2 + 1):
                     xl, xr = _block_span(u, B[_Y + np.uint64(m * _BLOCK)] - v, inv_a, b_a, a_limit, det, zero, one,

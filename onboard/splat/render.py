@@ -54,8 +54,9 @@ class _RasterizeCPU(torch.autograd.Function):
         arrays.append(cpu_kernel.alpha_limits(arrays[3]))
         offsets, pairs = cpu_kernel.bin_gaussians(arrays[0], arrays[1], arrays[5], radii_np, order, width, height,
                                                   numba.get_num_threads())
-        if arrays[0].dtype == np.float32 and np.diff(offsets).max(initial=0) >= cpu_kernel.MAX_TILE_PAIRS_FLOAT32:
-            raise ValueError(f"a tile lists {np.diff(offsets).max()} Gaussians; the float32 kernels take at most "
+        most = int(np.diff(offsets).max(initial=0))  # the longest tile list
+        if arrays[0].dtype == np.float32 and most >= cpu_kernel.MAX_TILE_PAIRS_FLOAT32:
+            raise ValueError(f"a tile lists {most} Gaussians; the float32 kernels take at most "
                              f"{cpu_kernel.MAX_TILE_PAIRS_FLOAT32 - 1} (render the map in float64)")
         bg = background.detach().numpy().astype(arrays[0].dtype)
         color, depth, final_t, stop = cpu_kernel.rasterize_forward(*arrays, offsets, pairs, width, height, bg,
