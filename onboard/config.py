@@ -175,7 +175,9 @@ class ZenohConfig(_Section):
     is passed through to Zenoh's ``transport/link/tls`` settings for real deployments. With
     ``shared_memory`` (on by default), large messages between two sessions on the same computer that both
     have it on (the camera driver and the onboard process) go through shared memory instead of the socket;
-    a peer on another computer, or one with it off, gets them over the network as before."""
+    a peer on another computer, or one with it off, gets them over the network as before. Zenoh's
+    threads run at real-time priority ``realtime_priority`` where the process may (see
+    ``onboard/runtime/realtime.py``)."""
 
     prefix: str = Field(default="drone", min_length=1, description="vehicle key prefix")
     mode: Literal["peer", "client"] = "peer"
@@ -185,6 +187,9 @@ class ZenohConfig(_Section):
     tls: Optional[dict[str, Any]] = None
     shared_memory: bool = Field(default=True, description="Zenoh's shared-memory transport between processes on "
                                                           "this computer (transport/shared_memory/enabled)")
+    realtime_priority: Optional[int] = Field(
+        default=10, ge=1, le=99, description="SCHED_FIFO priority of the threads that move frames and poses (Zenoh's "
+        "network threads; the replay tool's publishing loop); null: normal scheduling (onboard/runtime/realtime.py)")
 
     @field_validator("prefix")
     @classmethod

@@ -12,6 +12,7 @@ from onboard.runtime.flight_log import read_flight_log
 from onboard.runtime.mavlink_out import FrdConverter
 from onboard.runtime.messages import FrameMessage, decode_status, encode_frame
 from onboard.runtime.process import OnboardProcess
+from onboard.runtime.realtime import ZENOH_THREAD
 from onboard.runtime.transport import keys, open_session
 from onboard.config import ZenohConfig
 from tools.mavlink_listener import MavlinkListener
@@ -68,10 +69,22 @@ def _wait(cond, timeout=20.0):
     return cond()
 
 
-def _run(tmp_path, frames_or_payloads, zport, mport, pause=0.12, *extra):
+class _ThreadRecordingProcess(OnboardProcess):
+    """The onboard process, noting the name of each thread its receiving callback runs in."""
+
+    def __init__(self, *a, **kw):
+        super().__init__(*a, **kw)
+        self.receiving_threads = set()
+
+    def _on_frame(self, sample):
+        self.receiving_threads.add(open("/proc/thread-self/comm").read().strip())
+        super()._on_frame(sample)
+
+
+def _run(tmp_path, frames_or_payloads, zport, mport, pause=0.12, *extra, process_type=OnboardProcess):
     cfg = _cfg(zport, mport, *extra)
     listener = MavlinkListener(f"udpin:127.0.0.1:{mport}").start()
-    process = OnboardProcess(cfg, StereoOdometry(cfg), log_path=tmp_path / "onboard.mcap").start()
+    process = process_type(cfg, StereoOdometry(cfg), log_path=tmp_path / "onboard.mcap").start()
     statuses = []
     watcher = open_session(ZenohConfig(connect=[f"tcp/127.0.0.1:{zport}"]))
     sub = watcher.declare_subscriber(keys("drone")["status"], lambda s: statuses.append(decode_status(s.payload.to_bytes())))
@@ -90,12 +103,13 @@ def _run(tmp_path, frames_or_payloads, zport, mport, pause=0.12, *extra):
         watcher.close()
         time.sleep(0.2)
         listener.stop()
-    return cfg, final, listener, statuses
+    return cfg, final, listener, statuses, process
 
 
 def test_frames_in_poses_out_match_the_estimator_and_the_log(tmp_path, flight):
     frames = flight[:16]
-    cfg, final, listener, statuses = _run(tmp_path, [_frame_bytes(f) for f in frames], ZENOH_PORT, MAVLINK_PORT)
+    cfg, final, listener, statuses, process = _run(tmp_path, [_frame_bytes(f) for f in frames], ZENOH_PORT,
+                                                   MAVLINK_PORT, process_type=_ThreadRecordingProcess)
     odo = listener.of_type("ODOMETRY")
     assert final["frames"]["processed"] == 16 and final["frames"]["dropped_queue"] == 0
     assert len(odo) == 16
@@ -116,6 +130,16 @@ def test_frames_in_poses_out_match_the_estimator_and_the_log(tmp_path, flight):
     assert listener.of_type("HEARTBEAT")
     assert any(s["tracking"] == "ok" for s in statuses)
     assert final["latency_receive_to_mavlink"]["p50_ms"] > 0
+    # each frame's stages in the log add up: receive -> queue -> decode -> estimator -> ODOMETRY sent
+    for r in records["/slam/odometry"]:
+        stages = [r["queue_ms"], r["decode_ms"], r["compute_ms"], r["send_ms"], r["pose_put_ms"]]
+        assert min(stages) >= 0 and r["compute_ms"] > 0
+        assert r["latency_ms"] == pytest.approx(sum(stages[:4]), abs=1e-3)
+        assert r["sent_ns"] - r["received_ns"] == pytest.approx(r["latency_ms"] * 1e6, abs=1)
+    # the callback runs in Zenoh's own receiving threads (no hand-off to a Python thread), and the status says
+    # how Zenoh's threads are scheduled
+    assert process.receiving_threads and all(ZENOH_THREAD.fullmatch(n) for n in process.receiving_threads)
+    assert sum(final["zenoh_threads"].values()) >= 4
 
 
 def test_corrupt_wrong_size_and_out_of_order_frames_are_skipped_and_told(tmp_path, flight):
@@ -126,7 +150,7 @@ def test_corrupt_wrong_size_and_out_of_order_frames_are_skipped_and_told(tmp_pat
     small = encode_frame(FrameMessage(f[4].stamp_ns - 1, f[4].left[:100, :100].copy(), f[4].right[:100, :100].copy()))
     truncated = good[4][:-1000]
     payloads = good[:3] + [bytes(corrupt), small, truncated, good[2], good[4], good[5]]
-    _, final, listener, _ = _run(tmp_path, payloads, ZENOH_PORT + 1, MAVLINK_PORT + 1)
+    _, final, listener, _, _ = _run(tmp_path, payloads, ZENOH_PORT + 1, MAVLINK_PORT + 1)
     counts = final["frames"]
     assert counts["corrupt"] == 2 and counts["wrong_size"] == 1 and counts["out_of_order"] == 1
     assert counts["processed"] == 5
@@ -137,7 +161,7 @@ def test_corrupt_wrong_size_and_out_of_order_frames_are_skipped_and_told(tmp_pat
 
 def test_a_burst_faster_than_compute_drops_the_oldest_and_counts(tmp_path, flight):
     payloads = [_frame_bytes(x) for x in flight[:24]]
-    _, final, listener, _ = _run(tmp_path, payloads, ZENOH_PORT + 2, MAVLINK_PORT + 2, 0.0, "runtime.queue_frames=2")
+    _, final, listener, _, _ = _run(tmp_path, payloads, ZENOH_PORT + 2, MAVLINK_PORT + 2, 0.0, "runtime.queue_frames=2")
     counts = final["frames"]
     assert counts["received"] == 24
     assert counts["dropped_queue"] > 0
@@ -150,7 +174,7 @@ def test_a_forced_reinitialisation_increments_the_reset_counter(tmp_path, flight
     f = flight
     blank = FrameMessage(f[8].stamp_ns, np.zeros_like(f[8].left), np.zeros_like(f[8].right))
     payloads = [_frame_bytes(x) for x in f[:8]] + [encode_frame(blank)] + [_frame_bytes(x) for x in f[9:20]]
-    _, final, listener, _ = _run(tmp_path, payloads, ZENOH_PORT + 3, MAVLINK_PORT + 3)
+    _, final, listener, _, _ = _run(tmp_path, payloads, ZENOH_PORT + 3, MAVLINK_PORT + 3)
     odo = listener.of_type("ODOMETRY")
     resets = [m["reset_counter"] for m in odo]
     assert resets[:8] == [0] * 8 and resets[8] == 1

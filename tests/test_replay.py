@@ -1,6 +1,8 @@
+import os
 import time
 
 import numpy as np
+import pytest
 
 from onboard.config import ZenohConfig
 from onboard.io.mcap_log import McapLogReader
@@ -104,3 +106,65 @@ def test_replay_reads_each_frame_just_before_it_is_due_not_while_the_last_one_is
     # reading ~5 ms), not right after it.
     gaps_ms = (np.array(log.read_starts[2:5]) - walls[1:4]) / 1e6
     assert np.all(gaps_ms > 20), gaps_ms
+
+
+class _PolicyLog(McapLogReader):
+    """The indoor log, noting the scheduling policy of the thread that reads each frame."""
+
+    def __init__(self, path):
+        super().__init__(path)
+        self.read_policies: list[int] = []
+
+    def __iter__(self):
+        for frame in super().__iter__():
+            self.read_policies.append(os.sched_getscheduler(0))
+            yield frame
+
+
+class _PolicySession:
+    """A real Zenoh session whose publishers note the scheduling policy and priority of the thread at each put."""
+
+    def __init__(self, session):
+        self.session, self.put_policies = session, []
+
+    def declare_publisher(self, key, **kw):
+        pub, policies = self.session.declare_publisher(key, **kw), self.put_policies
+
+        class Publisher:
+            matching_status = pub.matching_status
+
+            def put(self, payload):
+                policies.append((os.sched_getscheduler(0), os.sched_getparam(0).sched_priority))
+                pub.put(payload)
+
+            def undeclare(self):
+                pub.undeclare()
+
+        return Publisher()
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_getscheduler"), reason="Linux scheduling policies")
+def test_in_real_time_frames_are_read_at_normal_priority_and_put_at_the_realtime_one(indoor_log, monkeypatch):
+    """The camera driver's part (waiting for the frame's time, the put) runs at SCHED_FIFO ``realtime_priority``;
+    reading the log (decoding images) does not, so as not to keep the subscriber's estimator off a core; as fast
+    as possible, nothing runs at real-time priority. Where the process may not use SCHED_FIFO, nothing does."""
+    import tools.replay
+    from onboard.runtime.realtime import RealtimeSection
+
+    with RealtimeSection(9) as refused:
+        pass
+    rx = open_session(ZenohConfig(listen=["tcp/127.0.0.1:17455"]))
+    tx = _PolicySession(open_session(ZenohConfig(connect=["tcp/127.0.0.1:17455"])))
+    try:
+        for rate, expected in ((1.0, (os.SCHED_OTHER, 0) if refused else (os.SCHED_FIFO, 9)),
+                               (0.0, (os.SCHED_OTHER, 0))):
+            log = _PolicyLog(indoor_log)
+            monkeypatch.setattr(tools.replay, "open_sequence", lambda src: log)
+            tx.put_policies.clear()
+            r = replay(indoor_log, ZenohConfig(prefix="replayrt", realtime_priority=9), rate=rate, session=tx)
+            assert r["sent"] == 6
+            assert log.read_policies == [os.SCHED_OTHER] * 6
+            assert tx.put_policies == [expected] * 6
+    finally:
+        tx.session.close()
+        rx.close()

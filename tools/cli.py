@@ -55,8 +55,9 @@ def _cmd_replay(a) -> int:
     from onboard.config import ZenohConfig
     from tools.replay import replay
 
+    priority = {} if a.realtime_priority is None else {"realtime_priority": a.realtime_priority or None}
     zcfg = ZenohConfig(prefix=a.prefix, mode=a.mode, connect=a.connect, listen=a.listen,
-                       shared_memory=not a.no_shared_memory)
+                       shared_memory=not a.no_shared_memory, **priority)
     r = replay(a.src, zcfg, rate=a.rate, encoding=a.encoding, progress=_Progress("replay"),
                wait_for_subscriber_s=a.wait_for_subscriber)
     print(f"published {r['sent']} frames on {a.prefix}/camera/stereo in {r['seconds']:.1f} s; skipped {r['skipped']}")
@@ -196,6 +197,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--encoding", default="raw", choices=("raw", "png"))
     r.add_argument("--no-shared-memory", action="store_true",
                    help="frames over the socket even to a subscriber on this computer (zenoh.shared_memory: false)")
+    r.add_argument("--realtime-priority", type=int, metavar="N",
+                   help="SCHED_FIFO priority of Zenoh's threads and, in real time, of the publishing loop "
+                        "(default: zenoh.realtime_priority's default; 0: normal scheduling)")
     r.add_argument("--wait-for-subscriber", type=float, default=0.0, metavar="S",
                    help="wait up to S seconds for a subscriber before the first frame (0: publish at once)")
     r.add_argument("--published", metavar="FILE.jsonl",

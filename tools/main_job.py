@@ -32,7 +32,7 @@ from onboard.runtime.mavlink_out import FrdConverter
 from onboard.runtime.messages import decode_status
 from onboard.runtime.process import OnboardProcess
 from onboard.runtime.transport import keys, open_session
-from tools.mavlink_listener import MavlinkListener
+from tools.mavlink_listener import STAND_IN_PRIORITY, MavlinkListener
 from tools.replay import replay
 
 ZENOH_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -141,7 +141,7 @@ def run_main_job(cfg: Config, config_path: str, overrides: list[str], out: Path,
     print(f"      {render_or_reuse(cfg, log, progress_factory('simulate'))}", flush=True)
 
     print(f"[2/5] starting the MAVLink receiver (udpin:127.0.0.1:{MAVLINK_PORT}) and the onboard process", flush=True)
-    listener = MavlinkListener(f"udpin:127.0.0.1:{MAVLINK_PORT}").start()
+    listener = MavlinkListener(f"udpin:127.0.0.1:{MAVLINK_PORT}", STAND_IN_PRIORITY).start()
     onboard = OnboardSubprocess(config_path, overrides, out / "onboard.mcap", f"udpout:127.0.0.1:{MAVLINK_PORT}")
     try:
         onboard.wait_ready(120)

@@ -1,5 +1,9 @@
 """A small MAVLink receiver standing in for the autopilot: records every ODOMETRY,
-VISION_POSITION_ESTIMATE and HEARTBEAT it gets, with the wall-clock time of arrival."""
+VISION_POSITION_ESTIMATE and HEARTBEAT it gets, with the wall-clock time of arrival.
+
+On a drone the autopilot has its own processor. Here it shares the companion computer's cores with
+the estimator, so for latency measurements its receiving thread can run at real-time priority
+(``realtime_priority``), so that what it records is when the message arrived, not when a core was free."""
 from __future__ import annotations
 
 import json
@@ -11,16 +15,21 @@ from pathlib import Path
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
+from onboard.runtime.realtime import RealtimeSection  # noqa: E402
+
 RECORDED = ("ODOMETRY", "VISION_POSITION_ESTIMATE", "HEARTBEAT")
+STAND_IN_PRIORITY = 10  # what the main job and the runtime benchmark give the receiving thread
 
 
 class MavlinkListener:
-    """Receives on ``connection`` (e.g. ``udpin:127.0.0.1:14540``) in a thread until ``stop()``."""
+    """Receives on ``connection`` (e.g. ``udpin:127.0.0.1:14540``) in a thread until ``stop()``; that thread at
+    SCHED_FIFO ``realtime_priority`` if given (and permitted)."""
 
-    def __init__(self, connection: str) -> None:
+    def __init__(self, connection: str, realtime_priority: int | None = None) -> None:
         self.connection = mavutil.mavlink_connection(connection, dialect="common")
         self.messages: list[dict] = []
         self.bad = 0  # messages that failed MAVLink's checksum / parsing
+        self.realtime_priority = realtime_priority
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="mavlink-listener", daemon=True)
 
@@ -29,6 +38,10 @@ class MavlinkListener:
         return self
 
     def _run(self) -> None:
+        with RealtimeSection(self.realtime_priority, "the MAVLink receiver"):
+            self._receive()
+
+    def _receive(self) -> None:
         while not self._stop.is_set():
             msg = self.connection.recv_match(blocking=True, timeout=0.1)
             if msg is None:
@@ -66,8 +79,10 @@ def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("connection", help="pymavlink connection string, e.g. udpin:127.0.0.1:14540")
     p.add_argument("--out", required=True, help="JSON-lines file of the received messages")
+    p.add_argument("--realtime-priority", type=int, metavar="N",
+                   help="receive at SCHED_FIFO priority N (latency measurements on a shared computer)")
     a = p.parse_args(argv)
-    listener = MavlinkListener(a.connection).start()
+    listener = MavlinkListener(a.connection, a.realtime_priority).start()
     done = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: done.set())

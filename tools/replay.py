@@ -3,7 +3,9 @@
 ``rate`` 1.0 keeps the recording's timing, 2.0 plays twice as fast, 0 publishes as fast as Zenoh
 accepts (the publisher blocks under congestion rather than dropping, so a slow subscriber on a
 reliable link paces it). In real time each frame is read from the log shortly before it is due, away
-from the send of the frame before it.
+from the send of the frame before it, and the publishing loop runs at the session's
+``realtime_priority`` (SCHED_FIFO, as a camera driver would: a put that waits for a core behind
+the subscriber's compute is late by a scheduler tick; as fast as possible it runs at normal priority).
 """
 from __future__ import annotations
 
@@ -16,6 +18,7 @@ import zenoh
 from onboard.config import ZenohConfig
 from onboard.io.sequences import open_sequence
 from onboard.runtime.messages import FrameMessage, encode_frame
+from onboard.runtime.realtime import RealtimeSection
 from onboard.runtime.transport import keys, open_session
 
 
@@ -44,8 +47,6 @@ def replay(src: str | Path, zcfg: ZenohConfig, rate: float = 1.0, encoding: str 
     own = session is None
     session = session or open_session(zcfg)
     pub = session.declare_publisher(keys(zcfg.prefix)["stereo"], congestion_control=zenoh.CongestionControl.BLOCK)
-    sent, t_log0, last_stamp, interval = 0, None, None, float("inf")
-    published: list[tuple[int, int]] = []
     try:
         deadline = time.monotonic() + wait_for_subscriber_s
         while wait_for_subscriber_s > 0 and not pub.matching_status.matching:
@@ -53,39 +54,55 @@ def replay(src: str | Path, zcfg: ZenohConfig, rate: float = 1.0, encoding: str 
                 raise ValueError(f"no subscriber on {keys(zcfg.prefix)['stereo']} after {wait_for_subscriber_s} s "
                                  f"(connect {zcfg.connect}, listen {zcfg.listen})")
             time.sleep(0.01)
-        frames = iter(seq)
-        read_s, read_at = 0.0, None  # how long reading a frame takes (running mean); when to read the next
-        t_wall0 = time.perf_counter()
-        while True:
-            if read_at is not None:
-                _sleep_until(read_at)
-            t_read = time.perf_counter()
-            frame = next(frames, None)
-            if frame is None:
-                break
-            if rate > 0:
-                took = time.perf_counter() - t_read
-                read_s = took if sent == 0 else 0.9 * read_s + 0.1 * took
-                t_log0 = frame.stamp_ns if t_log0 is None else t_log0
-                due = t_wall0 + (frame.stamp_ns - t_log0) / 1e9 / rate
-                _sleep_until(due)
-                # Read the next frame just before it can be due (the shortest interval so far: after a gap in the
-                # log it is not read late), not right after this put: reading then (decoding images, parsing the
-                # log) competes with sending this frame and shows in its latency (2-core machine, 10 Hz 640x480:
-                # p99 6-7 ms instead of 2 ms at the receiver).
-                if last_stamp is not None and frame.stamp_ns > last_stamp:
-                    interval = min(interval, (frame.stamp_ns - last_stamp) / 1e9 / rate)
-                read_at = due + interval - 2 * read_s - READ_MARGIN_S if interval < float("inf") else None
-                last_stamp = frame.stamp_ns
-            payload = encode_frame(FrameMessage(frame.stamp_ns, frame.left, frame.right), encoding)
-            published.append((frame.stamp_ns, time.time_ns()))
-            pub.put(payload)
-            sent += 1
-            if progress is not None:
-                progress(sent, len(seq))
+        sent, published, seconds = _publish(seq, pub, rate, encoding, progress,
+                                            RealtimeSection(zcfg.realtime_priority if rate > 0 else None,
+                                                            "the publishing loop"))
     finally:
         pub.undeclare()
         if own:
             session.close()
-    return {"sent": sent, "skipped": seq.skipped.count, "seconds": time.perf_counter() - t_wall0,
-            "published": published}
+    return {"sent": sent, "skipped": seq.skipped.count, "seconds": seconds, "published": published}
+
+
+def _publish(seq, pub, rate: float, encoding: str, progress,
+             realtime: RealtimeSection) -> tuple[int, list[tuple[int, int]], float]:
+    """The publishing loop of :func:`replay`: each frame is read at normal priority, then waited for and put inside
+    ``realtime`` (reading, which decodes images, is not what a camera driver does at its priority: a real-time
+    thread decoding would keep the subscriber's estimator off its core). Returns (frames sent, published,
+    seconds)."""
+    sent, t_log0, last_stamp, interval = 0, None, None, float("inf")
+    published: list[tuple[int, int]] = []
+    frames = iter(seq)
+    read_s, read_at = 0.0, None  # how long reading a frame takes (running mean); when to read the next
+    t_wall0 = time.perf_counter()
+    while True:
+        if read_at is not None:
+            _sleep_until(read_at)
+        t_read = time.perf_counter()
+        frame = next(frames, None)
+        if frame is None:
+            break
+        due = None
+        if rate > 0:
+            took = time.perf_counter() - t_read
+            read_s = took if sent == 0 else 0.9 * read_s + 0.1 * took
+            t_log0 = frame.stamp_ns if t_log0 is None else t_log0
+            due = t_wall0 + (frame.stamp_ns - t_log0) / 1e9 / rate
+            # Read the next frame just before it can be due (the shortest interval so far: after a gap in the
+            # log it is not read late), not right after this put: reading then (decoding images, parsing the
+            # log) competes with sending this frame and shows in its latency (2-core machine, 10 Hz 640x480:
+            # p99 6-7 ms instead of 2 ms at the receiver).
+            if last_stamp is not None and frame.stamp_ns > last_stamp:
+                interval = min(interval, (frame.stamp_ns - last_stamp) / 1e9 / rate)
+            read_at = due + interval - 2 * read_s - READ_MARGIN_S if interval < float("inf") else None
+            last_stamp = frame.stamp_ns
+        with realtime:
+            if due is not None:
+                _sleep_until(due)
+            payload = encode_frame(FrameMessage(frame.stamp_ns, frame.left, frame.right), encoding)
+            published.append((frame.stamp_ns, time.time_ns()))
+            pub.put(payload)
+        sent += 1
+        if progress is not None:
+            progress(sent, len(seq))
+    return sent, published, time.perf_counter() - t_wall0

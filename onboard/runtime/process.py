@@ -2,7 +2,9 @@
 
 Threads, so that receiving never waits for compute:
 
-- Zenoh's callback only appends the raw message to a bounded :class:`FrameQueue`. Drop policy:
+- Zenoh's callback runs in Zenoh's own receiving thread (not handed to a Python thread: one wake-up
+  less per frame; with ``zenoh.realtime_priority`` that thread is SCHED_FIFO, see ``realtime.py``)
+  and only appends the raw message to a bounded :class:`FrameQueue`. Drop policy:
   keep the newest; when the queue is full the oldest waiting frame is dropped and counted
   (``dropped_queue``): the autopilot wants the latest pose, not a backlog.
 - The estimator thread decodes (a corrupt message, a frame of the wrong size or a stamp not after
@@ -29,6 +31,7 @@ from pathlib import Path
 from typing import Optional, Protocol
 
 import numpy as np
+import zenoh
 
 from ..config import Config
 from ..frontend.odometry import OdometryResult
@@ -37,6 +40,7 @@ from ..io.frames import StereoFrame
 from .flight_log import FlightLog
 from .mavlink_out import BodyOdometry, MavlinkSender, mavlink_quality
 from .messages import MessageError, PoseMessage, decode_frame, encode_pose, encode_status
+from .realtime import zenoh_thread_policies
 from .transport import keys, open_session
 
 
@@ -78,6 +82,19 @@ class FrameQueue:
     def __len__(self) -> int:
         with self._cond:
             return len(self._items)
+
+
+@dataclass
+class FrameTimes:
+    """When each stage of one frame ended (wall clock, time.time_ns): Zenoh handed it over, the estimator thread
+    took it from the queue, decoded and checked it, estimated its pose, sent ODOMETRY, put the pose on Zenoh."""
+
+    received_ns: int
+    dequeued_ns: int
+    decoded_ns: int = 0
+    estimated_ns: int = 0
+    sent_ns: int = 0
+    put_ns: int = 0
 
 
 def _percentiles(values) -> dict:
@@ -130,7 +147,10 @@ class OnboardProcess:
         # it again (~30 ms each time otherwise) while a frame or a pose waits.
         gc.collect()
         gc.freeze()
-        self._subscriber = self.session.declare_subscriber(self.keys["stereo"], self._on_frame)
+        # indirect=False: the callback runs in Zenoh's receiving thread (zenoh-python's default hands each sample to
+        # a Python thread of normal priority, one more wake-up that waits behind the estimator for a core).
+        self._subscriber = self.session.declare_subscriber(
+            self.keys["stereo"], zenoh.handlers.Callback(self._on_frame, indirect=False))
         for target, name in ((self._estimate_loop, "estimator"), (self._record_loop, "recorder"),
                              (self._status_loop, "status")):
             self._threads[name] = threading.Thread(target=target, name=f"onboard-{name}", daemon=True)
@@ -196,34 +216,35 @@ class OnboardProcess:
             item = self.queue.get(timeout=0.1)
             if item is None:
                 continue
-            dequeued_ns = time.time_ns()
+            t = FrameTimes(item.received_ns, dequeued_ns=time.time_ns())
             frame = self._frame(item)
             if frame is None:
                 continue
-            t0 = time.perf_counter()
+            t.decoded_ns = time.time_ns()
             try:
                 result = self.estimator.process(frame)
             except Exception as e:  # an estimator bug must not take the autopilot's pose stream down
                 self._skip("estimator_error", f"frame {frame.stamp_ns}: {type(e).__name__}: {e}")
                 continue
-            compute_s = time.perf_counter() - t0
+            t.estimated_ns = time.time_ns()
             self.counts["processed"] += 1
-            body, sent_ns = self._publish_pose(item, compute_s, result)
-            self._outbox.put(("pose", item, dequeued_ns, compute_s, result, body, sent_ns))
+            body = self._publish_pose(result, t)
+            self._latency.append((t.sent_ns - t.received_ns) / 1e9)
+            self._compute.append((t.estimated_ns - t.decoded_ns) / 1e9)
+            self._outbox.put(("pose", t, result, body))
 
     # -- publishing ---------------------------------------------------------------------------
-    def _publish_pose(self, item: Received, compute_s: float, r: OdometryResult) -> tuple[BodyOdometry, int]:
-        """ODOMETRY to the autopilot and the pose on Zenoh; returns what went to MAVLink and when."""
+    def _publish_pose(self, r: OdometryResult, t: FrameTimes) -> BodyOdometry:
+        """ODOMETRY to the autopilot, then the pose on Zenoh (stamps ``t``); returns what went to MAVLink."""
         lost = r.quality < 0
         self.tracking = "lost" if lost else "ok"
         self.reset_counter = r.reset_counter
         body = self.mavlink.send_pose(r.stamp_ns, r.T_world_cam, r.quality, r.reset_counter)
+        t.sent_ns = time.time_ns()
         self._pose_pub.put(encode_pose(PoseMessage(r.stamp_ns, r.T_world_cam, max(r.quality, 0.0), r.reset_counter,
                                                    "lost" if lost else "ok")))
-        sent_ns = time.time_ns()
-        self._latency.append((sent_ns - item.received_ns) / 1e9)
-        self._compute.append(compute_s)
-        return body, sent_ns
+        t.put_ns = time.time_ns()
+        return body
 
     def _record_loop(self) -> None:
         while not (self._drain.is_set() and self._outbox.empty()):
@@ -238,16 +259,17 @@ class OnboardProcess:
                 self._record_pose(*payload)
             self.mavlink.heartbeat()
 
-    def _record_pose(self, item: Received, dequeued_ns: int, compute_s: float, r: OdometryResult,
-                     body: BodyOdometry, sent_ns: int) -> None:
+    def _record_pose(self, t: FrameTimes, r: OdometryResult, body: BodyOdometry) -> None:
         if self.flight_log is not None:
             self.flight_log.pose(r.stamp_ns, r.T_world_cam, {
                 "stamp_ns": r.stamp_ns, "quality": r.quality, "mavlink_quality": mavlink_quality(r.quality),
                 "method": r.method, "keyframe": r.is_keyframe, "inliers": r.inliers, "tracked": r.tracked,
                 "reset_counter": r.reset_counter, "position_frd": body.position.tolist(),
                 "quaternion_frd": body.quaternion.tolist(), "velocity_body": body.velocity.tolist(),
-                "received_ns": item.received_ns, "queue_ms": (dequeued_ns - item.received_ns) / 1e6,
-                "compute_ms": compute_s * 1e3, "sent_ns": sent_ns, "latency_ms": (sent_ns - item.received_ns) / 1e6,
+                "received_ns": t.received_ns, "queue_ms": (t.dequeued_ns - t.received_ns) / 1e6,
+                "decode_ms": (t.decoded_ns - t.dequeued_ns) / 1e6, "compute_ms": (t.estimated_ns - t.decoded_ns) / 1e6,
+                "send_ms": (t.sent_ns - t.estimated_ns) / 1e6, "sent_ns": t.sent_ns,
+                "pose_put_ms": (t.put_ns - t.sent_ns) / 1e6, "latency_ms": (t.sent_ns - t.received_ns) / 1e6,
             })
 
     def _status_loop(self) -> None:
@@ -274,6 +296,7 @@ class OnboardProcess:
             "reset_counter": self.reset_counter,
             "latency_receive_to_mavlink": _percentiles(list(self._latency)),
             "latency_estimator": _percentiles(list(self._compute)),
+            "zenoh_threads": zenoh_thread_policies(),
             "mavlink": {"connection": self.cfg.mavlink.connection, "sent": self.mavlink.sent,
                         "errors": self.mavlink.errors, "last_error": self.mavlink.last_error},
         }

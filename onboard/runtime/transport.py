@@ -6,6 +6,7 @@ import json
 import zenoh
 
 from ..config import ZenohConfig
+from .realtime import RealtimeSection, promote_zenoh_threads
 
 
 def keys(prefix: str) -> dict[str, str]:
@@ -29,9 +30,14 @@ def zenoh_config(cfg: ZenohConfig) -> zenoh.Config:
 
 
 def open_session(cfg: ZenohConfig) -> zenoh.Session:
-    """Open a Zenoh session; a bad endpoint or setting raises ValueError naming it."""
-    try:
-        return zenoh.open(zenoh_config(cfg))
-    except Exception as e:  # zenoh raises its own ZError for bad endpoints
-        raise ValueError(f"cannot open Zenoh session (mode {cfg.mode}, connect {cfg.connect}, "
-                         f"listen {cfg.listen}): {e}") from None
+    """Open a Zenoh session; a bad endpoint or setting raises ValueError naming it. With
+    ``cfg.realtime_priority``, Zenoh's threads (made now, from this thread, or already there) run SCHED_FIFO."""
+    with RealtimeSection(cfg.realtime_priority, "Zenoh's threads") as refused:
+        try:
+            session = zenoh.open(zenoh_config(cfg))
+        except Exception as e:  # zenoh raises its own ZError for bad endpoints
+            raise ValueError(f"cannot open Zenoh session (mode {cfg.mode}, connect {cfg.connect}, "
+                             f"listen {cfg.listen}): {e}") from None
+    if cfg.realtime_priority is not None and refused is None:
+        promote_zenoh_threads(cfg.realtime_priority)
+    return session

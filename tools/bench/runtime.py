@@ -6,9 +6,14 @@ the publisher is ``lsg replay`` (a child process, real time), the autopilot a MA
 process (so that its CPU use is measured alone).
 
 1. End to end: the simulated drone flight (640x480 gray, 20 Hz) with the real odometry. Per frame:
-   published -> received by the onboard process -> dequeued -> estimate done -> ODOMETRY received;
-   p50 / p99 of each stage and of the transport alone (total - estimator - queue wait), over the
-   frames after the first 5 (the route warming up; their worst total is printed apart).
+   published -> received by the onboard process -> dequeued -> decoded -> estimate done -> ODOMETRY
+   sent -> ODOMETRY received; p50 / p99 of each stage and of the transport alone (total - estimator -
+   queue wait), over the frames after the first 5 (the route warming up; their worst total is
+   printed apart). The three programs run as deployed: Zenoh's threads and the publisher's put at
+   ``zenoh.realtime_priority``; the autopilot stand-in receives at real-time priority too (a real
+   autopilot has its own processor). The receiver may stamp a message before the sender's clock
+   read after the send returns, so "sent" and "to the receiver" split a frame's time loosely; their
+   sum is exact.
 2. The transport alone: 600 frames at 10 Hz, 640x480 with a pass-through estimator (identity pose, no
    compute): latency, and the CPU time of the onboard side.
 
@@ -32,6 +37,7 @@ from onboard.config import load_config
 from onboard.frontend.odometry import OdometryResult, StereoOdometry
 from onboard.runtime.flight_log import read_flight_log
 from onboard.runtime.process import OnboardProcess
+from tools.mavlink_listener import STAND_IN_PRIORITY
 from tools.sim.simulator import record_simulation
 
 REPO = Path(__file__).resolve().parents[2]
@@ -84,7 +90,8 @@ def _run(cfg, estimator, tmp: Path, name: str, flight: Path):
     """Onboard process in this process, ``lsg replay`` and the MAVLink receiver as child processes.
     Returns (final status, flight-log path, ODOMETRY messages received, {stamp_ns: published ns}, CPU s, wall s)."""
     received, published, log = tmp / f"{name}-mavlink.jsonl", tmp / f"{name}-published.jsonl", tmp / f"{name}.mcap"
-    listener = _child(["tools.mavlink_listener", f"udpin:127.0.0.1:{MAVLINK}", "--out", str(received)], "listening")
+    listener = _child(["tools.mavlink_listener", f"udpin:127.0.0.1:{MAVLINK}", "--out", str(received),
+                       "--realtime-priority", str(STAND_IN_PRIORITY)], "listening")
     process = OnboardProcess(cfg, estimator, log_path=log).start()
     cpu0 = resource.getrusage(resource.RUSAGE_SELF)
     t0 = time.perf_counter()
@@ -111,8 +118,8 @@ WARMUP_FRAMES = 5  # the first frames after the Zenoh route opens (10-50 ms): re
 
 
 def _stages(log: Path, odometry: list[dict], sent: dict) -> np.ndarray:
-    """Per frame with a pose, in publishing order (ms): Zenoh, queue wait, estimator, decode + publish + MAVLink,
-    total."""
+    """Per frame with a pose, in publishing order (ms): Zenoh, queue wait, decode, estimator, ODOMETRY sent,
+    MAVLink/UDP to the receiver, total; and the pose's put on Zenoh (after ODOMETRY, not part of the total)."""
     records = {r["stamp_ns"] // 1000: r for r in read_flight_log(log)["/slam/odometry"]}
     rows = []
     for m in sorted(odometry, key=lambda m: m["time_usec"]):
@@ -120,28 +127,31 @@ def _stages(log: Path, odometry: list[dict], sent: dict) -> np.ndarray:
         if r is None or m["time_usec"] not in sent:
             continue
         pub = sent[m["time_usec"]]
-        rows.append(((r["received_ns"] - pub) / 1e6, r["queue_ms"], r["compute_ms"],
-                     (m["received_ns"] - r["received_ns"]) / 1e6 - r["queue_ms"] - r["compute_ms"],
-                     (m["received_ns"] - pub) / 1e6))
+        rows.append(((r["received_ns"] - pub) / 1e6, r["queue_ms"], r["decode_ms"], r["compute_ms"], r["send_ms"],
+                     (m["received_ns"] - r["sent_ns"]) / 1e6, (m["received_ns"] - pub) / 1e6, r["pose_put_ms"]))
     return np.array(rows)
+
+
+STAGES = ("Zenoh: published -> received by the onboard process", "input queue wait", "decode and check",
+          "estimator", "ODOMETRY encoded and sent", "MAVLink/UDP to the receiver",
+          "total: published -> ODOMETRY received", "(after ODOMETRY) the pose put on Zenoh")
+QUEUE, ESTIMATOR, TOTAL = 1, 3, 6
 
 
 def _print_stages(rows: np.ndarray) -> None:
     """The stage table of ``rows`` after the warm-up frames, and the warm-up frames' worst total."""
     if len(rows) <= WARMUP_FRAMES:
         raise RuntimeError(f"only {len(rows)} frames got a pose: too few for a latency table")
-    print(f"the first {WARMUP_FRAMES} frames (route warming up): total up to {rows[:WARMUP_FRAMES, 4].max():.1f} ms; "
-          f"the table is over the other {len(rows) - WARMUP_FRAMES}\n")
+    print(f"the first {WARMUP_FRAMES} frames (route warming up): total up to {rows[:WARMUP_FRAMES, TOTAL].max():.1f} "
+          f"ms; the table is over the other {len(rows) - WARMUP_FRAMES}\n")
     rows = rows[WARMUP_FRAMES:]
-    total, queue, compute = rows[:, 4], rows[:, 1], rows[:, 2]
     print("| stage | p50 ms | p99 ms |")
     print("|---|---|---|")
-    print(f"| Zenoh: published -> received by the onboard process | {_percentiles(rows[:, 0])} |")
-    print(f"| input queue wait | {_percentiles(queue)} |")
-    print(f"| estimator | {_percentiles(compute)} |")
-    print(f"| decode + publish + MAVLink/UDP to the receiver | {_percentiles(rows[:, 3])} |")
-    print(f"| total: published -> ODOMETRY received | {_percentiles(total)} |")
-    print(f"| transport added (total - estimator - queue wait) | {_percentiles(total - compute - queue)} |")
+    for i, name in enumerate(STAGES[:TOTAL + 1]):
+        print(f"| {name} | {_percentiles(rows[:, i])} |")
+    print(f"| transport added (total - estimator - queue wait) | "
+          f"{_percentiles(rows[:, TOTAL] - rows[:, ESTIMATOR] - rows[:, QUEUE])} |")
+    print(f"| {STAGES[-1]} | {_percentiles(rows[:, -1])} |")
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -174,7 +184,7 @@ def _bench(tmp: Path, frames: int, overrides: list[str]) -> None:
     record_simulation(cfg10, flight10, with_depth=False)
     final, log, odometry, sent, cpu, wall = _run(cfg10, PassThrough(), tmp, "transport", flight10)
     rows = _stages(log, odometry, sent)
-    alone = rows[WARMUP_FRAMES:, 4]
+    alone = rows[WARMUP_FRAMES:, TOTAL]
     print(f"\ntransport alone (pass-through estimator, 10 Hz 640x480 gray): {final['frames']['processed']} frames, "
           f"{len(odometry)} ODOMETRY received, {100 * np.mean(alone > 5):.1f} % of frames over 5 ms\n")
     _print_stages(rows)
