@@ -189,7 +189,8 @@ class ZenohConfig(_Section):
                                                           "this computer (transport/shared_memory/enabled)")
     realtime_priority: Optional[int] = Field(
         default=10, ge=1, le=99, description="SCHED_FIFO priority of the threads that move frames and poses (Zenoh's "
-        "network threads; the replay tool's publishing loop); null: normal scheduling (onboard/runtime/realtime.py)")
+        "threads, the onboard process's pose output, the replay tool's put); null: normal scheduling "
+        "(onboard/runtime/realtime.py)")
 
     @field_validator("prefix")
     @classmethod

@@ -1,6 +1,8 @@
 """Shared fixtures: small simulator configs and recorded logs, built once per session."""
 from __future__ import annotations
 
+import os
+import threading
 from pathlib import Path
 
 import pytest
@@ -8,6 +10,23 @@ import pytest
 from onboard.config import load_config
 
 REPO = Path(__file__).resolve().parent.parent
+
+
+def may_use_fifo() -> bool:
+    """Whether this process may make a thread SCHED_FIFO (root, CAP_SYS_NICE or an RLIMIT_RTPRIO)."""
+    out: list[bool] = []
+
+    def probe():
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+            out.append(True)
+        except (PermissionError, AttributeError):
+            out.append(False)
+
+    t = threading.Thread(target=probe)  # a throw-away thread: its policy ends with it
+    t.start()
+    t.join()
+    return out[0]
 DATA = Path(__file__).resolve().parent / "data"
 EUROC_MICRO = DATA / "euroc_v101_micro"
 

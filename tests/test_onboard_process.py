@@ -1,5 +1,6 @@
 """The onboard process on loopback with the real parts: Zenoh publisher -> onboard (real odometry) ->
 MAVLink receiver (pymavlink over UDP), the flight log, and what happens with bad input."""
+import os
 import time
 
 import numpy as np
@@ -18,7 +19,7 @@ from onboard.config import ZenohConfig
 from tools.mavlink_listener import MavlinkListener
 from tools.sim.simulator import StereoSimulator
 
-from .conftest import REPO
+from .conftest import REPO, may_use_fifo
 
 ZENOH_PORT, MAVLINK_PORT = 17461, 14661
 
@@ -70,11 +71,20 @@ def _wait(cond, timeout=20.0):
 
 
 class _ThreadRecordingProcess(OnboardProcess):
-    """The onboard process, noting the name of each thread its receiving callback runs in."""
+    """The onboard process, noting the name of each thread its receiving callback runs in, and the scheduling policy
+    and priority of each ODOMETRY send."""
 
     def __init__(self, *a, **kw):
         super().__init__(*a, **kw)
         self.receiving_threads = set()
+        self.send_policies = []
+        send = self.mavlink.send_pose
+
+        def noted(*args):
+            self.send_policies.append((os.sched_getscheduler(0), os.sched_getparam(0).sched_priority))
+            return send(*args)
+
+        self.mavlink.send_pose = noted
 
     def _on_frame(self, sample):
         self.receiving_threads.add(open("/proc/thread-self/comm").read().strip())
@@ -140,6 +150,11 @@ def test_frames_in_poses_out_match_the_estimator_and_the_log(tmp_path, flight):
     # how Zenoh's threads are scheduled
     assert process.receiving_threads and all(ZENOH_THREAD.fullmatch(n) for n in process.receiving_threads)
     assert sum(final["zenoh_threads"].values()) >= 4
+    # ODOMETRY goes out at zenoh.realtime_priority (where this process may use it), the thread is normal otherwise
+    rt = (os.SCHED_FIFO, cfg.zenoh.realtime_priority) if may_use_fifo() else (os.SCHED_OTHER, 0)
+    assert process.send_policies == [rt] * 16
+    if may_use_fifo():
+        assert final["zenoh_threads"] == {f"SCHED_FIFO {cfg.zenoh.realtime_priority}": sum(final["zenoh_threads"].values())}
 
 
 def test_corrupt_wrong_size_and_out_of_order_frames_are_skipped_and_told(tmp_path, flight):

@@ -12,27 +12,10 @@ from onboard.config import ZenohConfig
 from onboard.runtime.realtime import ZENOH_THREAD, RealtimeSection, zenoh_thread_policies
 from onboard.runtime.transport import keys, open_session
 
-from .conftest import REPO
+from .conftest import REPO, may_use_fifo
 
 
-def _may_use_fifo() -> bool:
-    """Whether this process may make a thread SCHED_FIFO (root, CAP_SYS_NICE or RLIMIT_RTPRIO)."""
-    out: list[bool] = []
-
-    def probe():
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
-            out.append(True)
-        except PermissionError:
-            out.append(False)
-
-    t = threading.Thread(target=probe)  # a throw-away thread: its policy ends with it
-    t.start()
-    t.join()
-    return out[0]
-
-
-needs_fifo = pytest.mark.skipif(not _may_use_fifo(), reason="this process may not use SCHED_FIFO (no CAP_SYS_NICE, "
+needs_fifo = pytest.mark.skipif(not may_use_fifo(), reason="this process may not use SCHED_FIFO (no CAP_SYS_NICE, "
                                                             "RLIMIT_RTPRIO 0)")
 
 
@@ -85,7 +68,7 @@ def test_without_the_privilege_a_clear_warning_once_and_normal_priority():
     assert r.stdout.splitlines() == [f"policy {os.SCHED_OTHER} refused True"] * 3
     warnings = [line for line in r.stderr.splitlines() if "normal priority" in line]
     assert len(warnings) == 1
-    assert "the publishing loop stay at normal priority" in warnings[0]
+    assert warnings[0].startswith("the publishing loop: normal priority, not real-time: SCHED_FIFO 10 is not permitted")
     assert "CAP_SYS_NICE" in warnings[0] and "LimitRTPRIO=10" in warnings[0]
 
 

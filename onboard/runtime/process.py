@@ -10,7 +10,7 @@ Threads, so that receiving never waits for compute:
 - The estimator thread decodes (a corrupt message, a frame of the wrong size or a stamp not after
   the previous one is skipped and counted, with the reason in the status), runs the estimator and
   sends the pose at once: ODOMETRY over MAVLink (a datagram or a serial write; no thread hand-off
-  between the estimate and the autopilot) and the pose on Zenoh.
+  between the estimate and the autopilot) and the pose on Zenoh, both at real-time priority.
 - The recorder thread writes the flight log and sends HEARTBEAT; the status (counters, tracking
   state, latency) goes out at ``runtime.status_hz``.
 
@@ -40,7 +40,7 @@ from ..io.frames import StereoFrame
 from .flight_log import FlightLog
 from .mavlink_out import BodyOdometry, MavlinkSender, mavlink_quality
 from .messages import MessageError, PoseMessage, decode_frame, encode_pose, encode_status
-from .realtime import zenoh_thread_policies
+from .realtime import RealtimeSection, promote_zenoh_threads, zenoh_thread_policies
 from .transport import keys, open_session
 
 
@@ -116,6 +116,9 @@ class OnboardProcess:
         self.calibration = cfg.rig.calibration
         self.queue = FrameQueue(cfg.runtime.queue_frames)
         self.mavlink = MavlinkSender(cfg.mavlink, cfg.rig.T_body_cam_matrix)
+        # the estimator thread sends the pose at real-time priority: at normal priority, a thread that an RT thread
+        # (Zenoh's, the receiver's) preempted there could wait a scheduler tick behind the compute threads
+        self._output_priority = RealtimeSection(cfg.zenoh.realtime_priority, "the pose output")
         self._own_session = session is None
         self.session = session or open_session(cfg.zenoh)
         self.keys = keys(cfg.zenoh.prefix)
@@ -235,15 +238,17 @@ class OnboardProcess:
 
     # -- publishing ---------------------------------------------------------------------------
     def _publish_pose(self, r: OdometryResult, t: FrameTimes) -> BodyOdometry:
-        """ODOMETRY to the autopilot, then the pose on Zenoh (stamps ``t``); returns what went to MAVLink."""
+        """ODOMETRY to the autopilot, then the pose on Zenoh (stamps ``t``), at ``zenoh.realtime_priority``; returns
+        what went to MAVLink."""
         lost = r.quality < 0
         self.tracking = "lost" if lost else "ok"
         self.reset_counter = r.reset_counter
-        body = self.mavlink.send_pose(r.stamp_ns, r.T_world_cam, r.quality, r.reset_counter)
-        t.sent_ns = time.time_ns()
-        self._pose_pub.put(encode_pose(PoseMessage(r.stamp_ns, r.T_world_cam, max(r.quality, 0.0), r.reset_counter,
-                                                   "lost" if lost else "ok")))
-        t.put_ns = time.time_ns()
+        with self._output_priority:
+            body = self.mavlink.send_pose(r.stamp_ns, r.T_world_cam, r.quality, r.reset_counter)
+            t.sent_ns = time.time_ns()
+            self._pose_pub.put(encode_pose(PoseMessage(r.stamp_ns, r.T_world_cam, max(r.quality, 0.0),
+                                                       r.reset_counter, "lost" if lost else "ok")))
+            t.put_ns = time.time_ns()
         return body
 
     def _record_loop(self) -> None:
@@ -274,7 +279,11 @@ class OnboardProcess:
 
     def _status_loop(self) -> None:
         period = 1.0 / self.cfg.runtime.status_hz
+        priority = self.cfg.zenoh.realtime_priority
+        refused = None  # open_session warned already if it was
         while not self._stop.wait(period):
+            if priority is not None and refused is None:
+                refused = promote_zenoh_threads(priority)  # Zenoh adds threads as it goes, some from normal ones
             self._outbox.put(("status", self.status()))
 
     def _write_status(self, status: dict) -> None:

@@ -39,9 +39,10 @@ def _set_fifo(tid: int, priority: int) -> Optional[str]:
     return None
 
 
-def _warn(reason: str, what: str) -> None:
-    log.warning("%s stay at normal priority: %s; frames and poses may wait for a core while the estimator is busy",
-                what, reason)
+def warn_normal_priority(reason: str, what: str) -> None:
+    """The warning that ``what`` runs at normal priority, and why."""
+    log.warning("%s: normal priority, not real-time: %s; frames and poses may wait for a core while the estimator "
+                "is busy", what, reason)
 
 
 class RealtimeSection:
@@ -61,7 +62,7 @@ class RealtimeSection:
         self.refused = _set_fifo(0, self.priority)
         if self.refused is not None:
             self._before = None
-            _warn(self.refused, self.what)
+            warn_normal_priority(self.refused, self.what)
         return self.refused
 
     def __exit__(self, *exc) -> None:
@@ -72,16 +73,14 @@ class RealtimeSection:
 
 def promote_zenoh_threads(priority: int) -> Optional[str]:
     """Every Zenoh runtime thread of this process to ``SCHED_FIFO`` ``priority`` (the runtimes live as long as
-    the process and may predate the session at hand). Returns None, or why it could not (warned)."""
+    the process, may predate the session at hand, and add threads as they go). Returns None, or why it could not
+    (not warned: the caller says it once)."""
     if not _TASKS.is_dir():
-        reason = "no /proc/self/task: not Linux"
-        _warn(reason, "Zenoh's threads")
-        return reason
+        return "no /proc/self/task: not Linux"
     for tid, name in _threads():
         if ZENOH_THREAD.fullmatch(name):
             reason = _set_fifo(tid, priority)
             if reason:
-                _warn(reason, "Zenoh's threads")
                 return reason
     return None
 

@@ -6,7 +6,7 @@ import json
 import zenoh
 
 from ..config import ZenohConfig
-from .realtime import RealtimeSection, promote_zenoh_threads
+from .realtime import RealtimeSection, promote_zenoh_threads, warn_normal_priority
 
 
 def keys(prefix: str) -> dict[str, str]:
@@ -39,5 +39,7 @@ def open_session(cfg: ZenohConfig) -> zenoh.Session:
             raise ValueError(f"cannot open Zenoh session (mode {cfg.mode}, connect {cfg.connect}, "
                              f"listen {cfg.listen}): {e}") from None
     if cfg.realtime_priority is not None and refused is None:
-        promote_zenoh_threads(cfg.realtime_priority)
+        refused = promote_zenoh_threads(cfg.realtime_priority)
+        if refused:
+            warn_normal_priority(refused, "Zenoh's threads")
     return session
