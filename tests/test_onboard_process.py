@@ -154,7 +154,8 @@ def test_frames_in_poses_out_match_the_estimator_and_the_log(tmp_path, flight):
     rt = (os.SCHED_FIFO, cfg.zenoh.realtime_priority) if may_use_fifo() else (os.SCHED_OTHER, 0)
     assert process.send_policies == [rt] * 16
     if may_use_fifo():
-        assert final["zenoh_threads"] == {f"SCHED_FIFO {cfg.zenoh.realtime_priority}": sum(final["zenoh_threads"].values())}
+        fifo = f"SCHED_FIFO {cfg.zenoh.realtime_priority}"
+        assert final["zenoh_threads"] == {fifo: sum(final["zenoh_threads"].values())}
 
 
 def test_corrupt_wrong_size_and_out_of_order_frames_are_skipped_and_told(tmp_path, flight):

@@ -32,7 +32,7 @@ from onboard.runtime.mavlink_out import FrdConverter
 from onboard.runtime.messages import decode_status
 from onboard.runtime.process import OnboardProcess
 from onboard.runtime.transport import keys, open_session
-from tools.mavlink_listener import STAND_IN_PRIORITY, MavlinkListener
+from tools.mavlink_listener import MavlinkListener
 from tools.replay import replay
 
 ZENOH_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -141,13 +141,15 @@ def run_main_job(cfg: Config, config_path: str, overrides: list[str], out: Path,
     print(f"      {render_or_reuse(cfg, log, progress_factory('simulate'))}", flush=True)
 
     print(f"[2/5] starting the MAVLink receiver (udpin:127.0.0.1:{MAVLINK_PORT}) and the onboard process", flush=True)
-    listener = MavlinkListener(f"udpin:127.0.0.1:{MAVLINK_PORT}", STAND_IN_PRIORITY).start()
+    # the autopilot stand-in receives at the transport's priority (a real autopilot has its own processor)
+    listener = MavlinkListener(f"udpin:127.0.0.1:{MAVLINK_PORT}", cfg.zenoh.realtime_priority).start()
     onboard = OnboardSubprocess(config_path, overrides, out / "onboard.mcap", f"udpout:127.0.0.1:{MAVLINK_PORT}")
     try:
         onboard.wait_ready(120)
         print(f"[3/5] replaying the flight over Zenoh in real time ({cfg.rig.rate_hz:g} Hz) into the onboard process",
               flush=True)
-        zcfg = ZenohConfig(prefix=cfg.zenoh.prefix, connect=[ZENOH_ENDPOINT])
+        zcfg = ZenohConfig(prefix=cfg.zenoh.prefix, connect=[ZENOH_ENDPOINT],
+                           realtime_priority=cfg.zenoh.realtime_priority)
         session = open_session(zcfg)
         status: dict = {}
         sub = session.declare_subscriber(keys(cfg.zenoh.prefix)["status"],

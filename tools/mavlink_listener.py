@@ -18,7 +18,6 @@ from pymavlink import mavutil  # noqa: E402
 from onboard.runtime.realtime import RealtimeSection  # noqa: E402
 
 RECORDED = ("ODOMETRY", "VISION_POSITION_ESTIMATE", "HEARTBEAT")
-STAND_IN_PRIORITY = 10  # what the main job and the runtime benchmark give the receiving thread
 
 
 class MavlinkListener:
@@ -80,9 +79,9 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("connection", help="pymavlink connection string, e.g. udpin:127.0.0.1:14540")
     p.add_argument("--out", required=True, help="JSON-lines file of the received messages")
     p.add_argument("--realtime-priority", type=int, metavar="N",
-                   help="receive at SCHED_FIFO priority N (latency measurements on a shared computer)")
+                   help="receive at SCHED_FIFO priority N (latency measurements on a shared computer; 0: normal)")
     a = p.parse_args(argv)
-    listener = MavlinkListener(a.connection, a.realtime_priority).start()
+    listener = MavlinkListener(a.connection, a.realtime_priority or None).start()
     done = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: done.set())

@@ -9,9 +9,9 @@ process (so that its CPU use is measured alone).
    published -> received by the onboard process -> dequeued -> decoded -> estimate done -> ODOMETRY
    sent -> ODOMETRY received; p50 / p99 of each stage and of the transport alone (total - estimator -
    queue wait), over the frames after the first 5 (the route warming up; their worst total is
-   printed apart). The three programs run as deployed: Zenoh's threads and the publisher's put at
-   ``zenoh.realtime_priority``; the autopilot stand-in receives at real-time priority too (a real
-   autopilot has its own processor). The receiver may stamp a message before the sender's clock
+   printed apart). The three programs run as deployed: Zenoh's threads, the publisher's put and the
+   pose output at ``zenoh.realtime_priority``; the autopilot stand-in receives at that priority too
+   (a real autopilot has its own processor). The receiver may stamp a message before the sender's clock
    read after the send returns, so "sent" and "to the receiver" split a frame's time loosely; their
    sum is exact.
 2. The transport alone: 600 frames at 10 Hz, 640x480 with a pass-through estimator (identity pose, no
@@ -37,7 +37,6 @@ from onboard.config import load_config
 from onboard.frontend.odometry import OdometryResult, StereoOdometry
 from onboard.runtime.flight_log import read_flight_log
 from onboard.runtime.process import OnboardProcess
-from tools.mavlink_listener import STAND_IN_PRIORITY
 from tools.sim.simulator import record_simulation
 
 REPO = Path(__file__).resolve().parents[2]
@@ -90,14 +89,16 @@ def _run(cfg, estimator, tmp: Path, name: str, flight: Path):
     """Onboard process in this process, ``lsg replay`` and the MAVLink receiver as child processes.
     Returns (final status, flight-log path, ODOMETRY messages received, {stamp_ns: published ns}, CPU s, wall s)."""
     received, published, log = tmp / f"{name}-mavlink.jsonl", tmp / f"{name}-published.jsonl", tmp / f"{name}.mcap"
+    priority = str(cfg.zenoh.realtime_priority or 0)  # the three programs alike; 0: normal scheduling
     listener = _child(["tools.mavlink_listener", f"udpin:127.0.0.1:{MAVLINK}", "--out", str(received),
-                       "--realtime-priority", str(STAND_IN_PRIORITY)], "listening")
+                       "--realtime-priority", priority], "listening")
     process = OnboardProcess(cfg, estimator, log_path=log).start()
     cpu0 = resource.getrusage(resource.RUSAGE_SELF)
     t0 = time.perf_counter()
     try:
         replay = _child(["tools.cli", "replay", str(flight), "--rate", "1", "--connect", ENDPOINT,
-                         "--wait-for-subscriber", "10", "--published", str(published)])
+                         "--wait-for-subscriber", "10", "--published", str(published),
+                         "--realtime-priority", priority])
         out, _ = replay.communicate()
         if replay.returncode != 0:
             raise RuntimeError(f"lsg replay failed:\n{out}")
@@ -157,7 +158,8 @@ def _print_stages(rows: np.ndarray) -> None:
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--frames", type=int, default=400)
-    p.add_argument("overrides", nargs="*", metavar="key.sub=value", help="config overrides of the end-to-end run")
+    p.add_argument("overrides", nargs="*", metavar="key.sub=value",
+                   help="config overrides of both runs, e.g. zenoh.realtime_priority=null (normal scheduling)")
     a = p.parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="lsg-bench-runtime-") as tmp:
         _bench(Path(tmp), a.frames, a.overrides)
@@ -179,7 +181,8 @@ def _bench(tmp: Path, frames: int, overrides: list[str]) -> None:
           f"20 Hz 640x480 gray, real odometry\n")
     _print_stages(rows)
 
-    cfg10 = load_config(REPO / "configs" / "sim_indoor.yaml", [*over, "rig.rate_hz=10", "sim.trajectory.num_frames=600"])
+    cfg10 = load_config(REPO / "configs" / "sim_indoor.yaml",
+                        [*over, *overrides, "rig.rate_hz=10", "sim.trajectory.num_frames=600"])
     flight10 = tmp / "flight10.mcap"
     record_simulation(cfg10, flight10, with_depth=False)
     final, log, odometry, sent, cpu, wall = _run(cfg10, PassThrough(), tmp, "transport", flight10)
