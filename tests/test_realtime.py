@@ -76,8 +76,8 @@ def test_without_the_privilege_a_clear_warning_once_and_normal_priority():
 def test_a_session_with_a_priority_runs_every_zenoh_thread_at_it_and_leaves_the_caller_normal():
     """Zenoh's runtimes are the process's: the first session (normal priority) makes their threads, the second one
     (priority 12) must raise those that are there, and the threads made later inherit it."""
-    listen = open_session(ZenohConfig(listen=["tcp/127.0.0.1:17451"], realtime_priority=None))
-    talk = open_session(ZenohConfig(connect=["tcp/127.0.0.1:17451"], realtime_priority=12))
+    listen = open_session(ZenohConfig(listen=["tcp/127.0.0.1:17457"], realtime_priority=None))
+    talk = open_session(ZenohConfig(connect=["tcp/127.0.0.1:17457"], realtime_priority=12))
     k = keys("rtdrone")
     threads = []
     sub = listen.declare_subscriber(k["status"], lambda s: threads.append(open("/proc/thread-self/comm").read()))
