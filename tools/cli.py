@@ -198,8 +198,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--no-shared-memory", action="store_true",
                    help="frames over the socket even to a subscriber on this computer (zenoh.shared_memory: false)")
     r.add_argument("--realtime-priority", type=int, metavar="N",
-                   help="SCHED_FIFO priority of Zenoh's threads and, in real time, of the publishing loop "
-                        "(default: zenoh.realtime_priority's default; 0: normal scheduling)")
+                   help="SCHED_FIFO priority of Zenoh's threads and, in real time, of the wait for each frame and "
+                        "its put (default: zenoh.realtime_priority's default; 0: normal scheduling)")
     r.add_argument("--wait-for-subscriber", type=float, default=0.0, metavar="S",
                    help="wait up to S seconds for a subscriber before the first frame (0: publish at once)")
     r.add_argument("--published", metavar="FILE.jsonl",

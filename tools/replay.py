@@ -3,9 +3,10 @@
 ``rate`` 1.0 keeps the recording's timing, 2.0 plays twice as fast, 0 publishes as fast as Zenoh
 accepts (the publisher blocks under congestion rather than dropping, so a slow subscriber on a
 reliable link paces it). In real time each frame is read from the log shortly before it is due, away
-from the send of the frame before it, and the publishing loop runs at the session's
+from the send of the frame before it; waiting for its time and the put run at the session's
 ``realtime_priority`` (SCHED_FIFO, as a camera driver would: a put that waits for a core behind
-the subscriber's compute is late by a scheduler tick; as fast as possible it runs at normal priority).
+the subscriber's compute is late by a scheduler tick), reading and encoding at normal priority. As
+fast as possible, everything runs at normal priority.
 """
 from __future__ import annotations
 
@@ -66,10 +67,10 @@ def replay(src: str | Path, zcfg: ZenohConfig, rate: float = 1.0, encoding: str 
 
 def _publish(seq, pub, rate: float, encoding: str, progress,
              realtime: RealtimeSection) -> tuple[int, list[tuple[int, int]], float]:
-    """The publishing loop of :func:`replay`: each frame is read at normal priority, then waited for and put inside
-    ``realtime`` (reading, which decodes images, is not what a camera driver does at its priority: a real-time
-    thread decoding would keep the subscriber's estimator off its core). Returns (frames sent, published,
-    seconds)."""
+    """The publishing loop of :func:`replay`: each frame is read and encoded at normal priority, then waited for and
+    put inside ``realtime`` (decoding or encoding images is not what a camera driver does at its priority: a
+    real-time thread doing it would keep the subscriber's estimator off its core). Returns (frames sent,
+    published, seconds)."""
     sent, t_log0, last_stamp, interval = 0, None, None, float("inf")
     published: list[tuple[int, int]] = []
     frames = iter(seq)
@@ -96,10 +97,10 @@ def _publish(seq, pub, rate: float, encoding: str, progress,
                 interval = min(interval, (frame.stamp_ns - last_stamp) / 1e9 / rate)
             read_at = due + interval - 2 * read_s - READ_MARGIN_S if interval < float("inf") else None
             last_stamp = frame.stamp_ns
+        payload = encode_frame(FrameMessage(frame.stamp_ns, frame.left, frame.right), encoding)
         with realtime:
             if due is not None:
                 _sleep_until(due)
-            payload = encode_frame(FrameMessage(frame.stamp_ns, frame.left, frame.right), encoding)
             published.append((frame.stamp_ns, time.time_ns()))
             pub.put(payload)
         sent += 1
