@@ -137,11 +137,13 @@ class OdometryConfig(_Section):
     max_point_depth_m: float = Field(default=30.0, gt=0, description="keyframe points farther away are not used")
     klt_window_px: int = Field(default=21, ge=5, le=63, description="KLT window side (pixels); smaller windows "
                                "follow a road's perspective change better, larger ones survive blur")
-    wait_tracked: Optional[int] = Field(default=None, ge=0, description="with async_keyframes: a frame with fewer "
-                                        "tracked points waits for the keyframe being built (a wait drops the frames "
-                                        "behind it; fewer points, a less accurate pose); default: min_tracked")
+    tracker_min_points: int = Field(default=150, ge=0, description="with async_keyframes: fewer points tracked -> "
+                                    "the frame path adds corners with a sparse stereo depth")
+    tracker_new_corners: int = Field(default=150, ge=1, description="corners added at most each time")
+    corner_spacing_px: int = Field(default=12, ge=1, description="least distance of a new corner from tracked points")
     async_keyframes: bool = Field(default=True, description="build keyframes (ALIKED, depth, LightGlue) in a "
-                                  "background thread while frames keep tracking the previous one")
+                                  "background thread while frames keep tracking the previous one: the frame path never "
+                                  "waits (false: in the frame's call, for offline runs)")
 
 
 class TrackingConfig(_Section):
@@ -213,6 +215,9 @@ class MavlinkConfig(_Section):
     heartbeat_hz: float = Field(default=1.0, gt=0)
     position_sigma_m: float = Field(default=0.02, gt=0, description="position standard deviation at quality 1")
     rotation_sigma_deg: float = Field(default=0.5, gt=0, description="attitude standard deviation at quality 1")
+    max_age_ms: float = Field(default=300.0, gt=0, description="a pose older than this (image time -> ready to send) "
+                              "is not sent: ArduPilot's EKF takes external navigation at most 500 ms old and PX4's "
+                              "EKF2_EV_DELAY goes up to 300 ms; a late pose would be fused as if it were fresh")
 
 
 class RuntimeConfig(_Section):
@@ -223,6 +228,8 @@ class RuntimeConfig(_Section):
     stale_after_s: float = Field(default=2.0, gt=0, description="no frame for this long: status says so")
     gil_switch_interval_ms: float = Field(default=0.5, gt=0, description="sys.setswitchinterval of the process "
                                           "(Python's default 5 ms delays the receiving thread)")
+    max_restarts: int = Field(default=3, ge=0, description="times a dead estimator thread is restarted before the "
+                              "process reports failed and `lsg onboard` exits non-zero (for its supervisor to restart)")
 
 
 class TrajectorySourceConfig(_Section):

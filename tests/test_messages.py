@@ -1,9 +1,13 @@
+import struct
+
 import numpy as np
 import pytest
 
 from onboard.geometry.se3 import se3_exp
-from onboard.runtime.messages import (FrameMessage, MessageError, PoseMessage, decode_frame, decode_pose,
-                                      decode_status, encode_frame, encode_pose, encode_status)
+from onboard.io.errors import DatasetError
+from onboard.io.images import decode_image, encode_png
+from onboard.runtime.messages import (FrameMessage, FrameSizeError, MessageError, PoseMessage, decode_frame,
+                                      decode_pose, decode_status, encode_frame, encode_pose, encode_status)
 
 
 @pytest.mark.parametrize("encoding, shape", [("raw", (48, 64)), ("png", (48, 64)), ("raw", (48, 64, 3)),
@@ -44,3 +48,26 @@ def test_pose_and_status_round_trip():
     assert decode_status(encode_status({"frames": 5}))["frames"] == 5
     with pytest.raises(MessageError, match="version"):
         decode_status(b'{"frames": 5}')
+
+
+def _png_frame(stamp, left: bytes, right: bytes, w=8, h=8, c=1) -> bytes:
+    head = struct.pack("<4sBBHqIHHBBxxII", b"LSGF", 1, 1, 0, stamp, 0, w, h, c, 0, len(left), len(right))
+    return head + left + right
+
+
+def test_malformed_png_images_raise_the_documented_error_not_the_decoders():
+    img = np.full((8, 8), 7, np.uint8)
+    png = encode_png(img)
+    forged = png[:16] + struct.pack(">II", 40000, 40000) + png[24:]  # IHDR claims 40000x40000
+    for left, match in [(b"", "not a PNG \\(0 bytes\\)"), (forged, "PNG header says 40000x40000, expected 8x8"),
+                        (b"\xff\xd8\xff" + bytes(40), "not a PNG"), (png[:8] + bytes(40), "truncated PNG"),
+                        (png[:30] + png[-12:], "not a decodable image")]:
+        with pytest.raises(MessageError, match=match):
+            decode_frame(_png_frame(1, left, png))
+    with pytest.raises(FrameSizeError, match="40000x40000x1, the rig is 8x8x1"):
+        decode_frame(_png_frame(1, forged, forged, 40000, 40000), expect=(8, 8, 1))
+    np.testing.assert_array_equal(decode_frame(_png_frame(1, png, png), expect=(8, 8, 1)).left, img)
+    with pytest.raises(DatasetError, match="more than"):
+        decode_image(png[:16] + struct.pack(">II", 1 << 20, 1 << 20) + png[24:], 1, "x")
+    with pytest.raises(DatasetError, match="empty image"):
+        decode_image(b"", 1, "x")

@@ -101,39 +101,78 @@ def test_dropped_frames_widen_the_guess_and_the_allowed_step_by_their_time(indoo
 
 
 class _SlowExtractor:
-    """ALIKED that takes 0.6 s more: a keyframe being built in the background stays unfinished for a while."""
+    """ALIKED that takes ``delay`` s more, or fails (``fail``) after its first call: keyframes built in the background
+    stay unfinished for a while, or never come."""
 
-    def __init__(self, cfg):
+    def __init__(self, cfg, delay=0.0, fail=False):
         from onboard.frontend.features import AlikedExtractor
 
         self.inner = AlikedExtractor(cfg.features)
+        self.delay, self.fail, self.calls = delay, fail, 0
 
     def extract(self, image, **kw):
         import time
 
-        time.sleep(0.6)
+        self.calls += 1
+        if self.fail and self.calls > 1:
+            raise RuntimeError("injected: no keyframe")
+        time.sleep(self.delay if self.calls > 1 else 0.0)
         return self.inner.extract(image, **kw)
 
 
-@pytest.mark.parametrize("wait_tracked, waits", [(0, False), (100_000, True)])
-def test_frames_wait_for_a_background_keyframe_only_under_wait_tracked(indoor_frames, wait_tracked, waits):
+def test_a_keyframe_that_takes_seconds_never_delays_a_frames_pose(indoor_frames):
     _, frames = indoor_frames
-    cfg = _indoor(40, "odometry.max_rotation_deg=0.5", f"odometry.wait_tracked={wait_tracked}")
-    odo = StereoOdometry(cfg, extractor=_SlowExtractor(cfg), initial_pose=frames[0].T_world_cam)
-    odo.process(frames[0])
-    # the flight turns: a keyframe is due within a few frames; its frame goes out at its KLT pose, flagged as a
-    # keyframe, while the keyframe is built in the background
-    started = None
-    for i, f in enumerate(frames[1:12], 1):
-        r = odo.process(f)
-        if r.method == "klt" and r.is_keyframe:
-            started = i
-            break
-    assert started is not None, "no background keyframe was started"
-    r = odo.process(frames[started + 1])
+    cfg = _indoor(40, "odometry.max_rotation_deg=0.5")  # a keyframe due within a few frames
+    odo = StereoOdometry(cfg, extractor=_SlowExtractor(cfg, delay=2.0), initial_pose=frames[0].T_world_cam)
+    results = [odo.process(f) for f in frames]
     odo.close()
-    assert (r.latency_s > 0.3) == waits
-    assert r.quality > 0
+    started = [r for r in results[1:] if r.is_keyframe]
+    assert started and all(r.method == "klt" for r in started), "a keyframe was started in the background"
+    # every frame's pose came from the tracker at once (ALIKED alone now takes 2 s)
+    assert max(r.latency_s for r in results[1:]) < 0.3
+    assert all(r.quality > 0 and r.reset_counter == 0 for r in results)
+    errors = [_relative_error(f.T_world_cam, r.T_world_cam)[0] for f, r in zip(frames, results)]
+    assert max(errors) < 0.05
+
+
+def test_the_frame_rate_tracker_alone_keeps_tracking_with_corners_and_sparse_stereo():
+    # 6 s of the drone flight at 320x240 where no keyframe after the first ever comes (the extractor fails): the
+    # frames are posed by KLT on the first keyframe's points and on the corners the tracker adds
+    cfg = _indoor(120)
+    frames = list(StereoSimulator(cfg))
+    extractor = _SlowExtractor(cfg, fail=True)
+    odo = StereoOdometry(cfg, extractor=extractor, initial_pose=frames[0].T_world_cam)
+    results = [odo.process(f) for f in frames]
+    odo.close()
+    assert odo.stats.keyframes == 1 and extractor.calls > 2, "keyframes were asked for and never came"
+    assert odo.stats.stage_s.get("corners", 0) > 0, "the tracker added corners"
+    assert all(r.method in ("init", "klt") and r.reset_counter == 0 for r in results)
+    path = sum(np.linalg.norm(a.T_world_cam[:3, 3] - b.T_world_cam[:3, 3]) for a, b in zip(frames, frames[1:]))
+    errors = [_relative_error(f.T_world_cam, r.T_world_cam) for f, r in zip(frames, results)]
+    # stated error: drift within 5 % of the path (and 2 degrees) over the flight
+    assert path > 1.0
+    assert max(t for t, _ in errors) < 0.05 * path and max(r for _, r in errors) < 2.0
+
+
+def test_the_keyframe_budget_cuts_back_when_frames_go_missing_and_recovers():
+    from onboard.frontend.odometry import KeyframeBudget
+
+    budget = KeyframeBudget(rate_hz=20.0, detect_scale=0.625)
+    t = 0
+    for _ in range(60):  # every frame arrives
+        t += 50_000_000
+        budget.observe(t, 0.05)
+    assert budget.level == 0 and budget.reasons() == [] and budget.lightglue("rotation")
+    for _ in range(30):  # one frame in three arrives: two thirds missing
+        t += 150_000_000
+        budget.observe(t, 0.15)
+    assert budget.level == 2 and budget.aliked_scale() == pytest.approx(0.375) and budget.spacing() == 1.5
+    assert not budget.lightglue("rotation") and budget.lightglue("weak klt")
+    assert "67 % of frames missed" in budget.reasons()[0]
+    for _ in range(200):  # all frames again: back down a level per calm window
+        t += 50_000_000
+        budget.observe(t, 0.05)
+    assert budget.level == 0 and budget.changes == 4  # 0 -> 1 -> 2 as the window filled, then 2 -> 1 -> 0
 
 
 def test_run_writes_tum_kitti_and_a_report(tmp_path, indoor_frames):

@@ -1,6 +1,7 @@
 """The onboard process on loopback with the real parts: Zenoh publisher -> onboard (real odometry) ->
 MAVLink receiver (pymavlink over UDP), the flight log, and what happens with bad input."""
 import os
+import struct
 import time
 
 import numpy as np
@@ -9,6 +10,7 @@ import zenoh
 
 from onboard.config import load_config
 from onboard.frontend.odometry import StereoOdometry
+from onboard.io.images import encode_png
 from onboard.runtime.flight_log import read_flight_log
 from onboard.runtime.mavlink_out import FrdConverter
 from onboard.runtime.messages import FrameMessage, decode_status, encode_frame
@@ -91,20 +93,26 @@ class _ThreadRecordingProcess(OnboardProcess):
         super()._on_frame(sample)
 
 
-def _run(tmp_path, frames_or_payloads, zport, mport, pause=0.12, *extra, process_type=OnboardProcess):
+def _run(tmp_path, frames_or_payloads, zport, mport, pause=0.12, *extra, process_type=OnboardProcess, wrap=None):
+    """Publish the payloads into a real OnboardProcess (odometry wrapped by ``wrap`` if given) over loopback Zenoh,
+    MAVLink to a real receiver; returns (config, final status, receiver, statuses seen on Zenoh, process)."""
     cfg = _cfg(zport, mport, *extra)
     listener = MavlinkListener(f"udpin:127.0.0.1:{mport}").start()
-    process = process_type(cfg, StereoOdometry(cfg), log_path=tmp_path / "onboard.mcap").start()
+    estimator = StereoOdometry(cfg) if wrap is None else wrap(StereoOdometry(cfg))
+    process = process_type(cfg, estimator, log_path=tmp_path / "onboard.mcap").start()
     statuses = []
     watcher = open_session(ZenohConfig(connect=[f"tcp/127.0.0.1:{zport}"]))
     sub = watcher.declare_subscriber(keys("drone")["status"], lambda s: statuses.append(decode_status(s.payload.to_bytes())))
     pub = Publisher(zport)
+    handled = lambda: process.counts["processed"] + sum(process.counts[k] for k in OnboardProcess.SKIP_KINDS) \
+        + process.queue.dropped  # noqa: E731
     try:
-        for p in frames_or_payloads:
+        for i, p in enumerate(frames_or_payloads):
             pub.send(p, pause)
+            if i == 0 and pause > 0:  # paced: the first frame (the first keyframe, models warming up) is slow
+                _wait(lambda: handled() >= 1)
         expected = len(frames_or_payloads)
-        _wait(lambda: process.counts["processed"] + sum(process.counts[k] for k in OnboardProcess.SKIP_KINDS)
-              + process.queue.dropped >= expected)
+        _wait(lambda: handled() >= expected)
         time.sleep(0.3)
     finally:
         pub.close()
@@ -175,15 +183,108 @@ def test_corrupt_wrong_size_and_out_of_order_frames_are_skipped_and_told(tmp_pat
     assert len(listener.of_type("ODOMETRY")) == 5
 
 
-def test_a_burst_faster_than_compute_drops_the_oldest_and_counts(tmp_path, flight):
+FRAME_HEADER = struct.Struct("<4sBBHqIHHBBxxII")  # the documented wire layout (onboard/runtime/messages.py)
+
+
+def _png_frame(stamp_ns, left_png: bytes, right_png: bytes, w=320, h=240, c=1) -> bytes:
+    """A PNG-encoded stereo frame message built by hand, so that its images can be anything."""
+    return FRAME_HEADER.pack(b"LSGF", 1, 1, 0, stamp_ns, 0, w, h, c, 0, len(left_png), len(right_png)) \
+        + left_png + right_png
+
+
+def _forged_png_size(png: bytes, w: int, h: int) -> bytes:
+    """The PNG with its IHDR claiming w x h (the chunk's CRC left stale: it must be refused before decoding)."""
+    return png[:16] + struct.pack(">II", w, h) + png[24:]
+
+
+class FailsOn:
+    """The odometry, raising on the frames whose stamps are given (an injected estimator failure)."""
+
+    def __init__(self, odometry, stamps, error=RuntimeError):
+        self.odometry, self.stamps, self.error = odometry, set(stamps), error
+
+    def process(self, frame):
+        if frame.stamp_ns in self.stamps:
+            self.stamps.discard(frame.stamp_ns)
+            raise self.error("injected failure")
+        return self.odometry.process(frame)
+
+    def close(self):
+        self.odometry.close()
+
+
+def test_malformed_frames_and_an_estimator_failure_are_skipped_and_the_next_frame_gets_its_pose(tmp_path, flight):
+    f = flight
+    png = [encode_png(x.left) for x in f[:8]]
+    payloads = [_frame_bytes(x) for x in f[:3]] + [
+        _png_frame(f[3].stamp_ns, b"", png[3]),  # a 0-byte left image
+        _png_frame(f[4].stamp_ns, _forged_png_size(png[4], 40000, 40000), png[4]),  # a PNG claiming 40000x40000
+        _png_frame(f[4].stamp_ns + 1, png[4], png[4], w=40000, h=40000),  # a frame header claiming it
+        _frame_bytes(f[5]),  # the estimator raises on this one
+        _frame_bytes(f[6]), _frame_bytes(f[7])]
+    _, final, listener, statuses, process = _run(tmp_path, payloads, ZENOH_PORT + 7, MAVLINK_PORT + 7,
+                                                 wrap=lambda odo: FailsOn(odo, [f[5].stamp_ns]))
+    counts = final["frames"]
+    assert counts["corrupt"] == 2 and counts["wrong_size"] == 1 and counts["estimator_error"] == 1
+    assert counts["processed"] == 5 and counts["estimator_restarts"] == 0
+    assert "0 bytes" in final["skip_reasons"]["corrupt"] or "40000x40000" in final["skip_reasons"]["corrupt"]
+    assert "40000x40000x1, the rig is 320x240x1" in final["skip_reasons"]["wrong_size"]
+    assert "RuntimeError: injected failure" in final["skip_reasons"]["estimator_error"]
+    # every good frame got its pose, the ones after the bad ones included
+    assert [m["time_usec"] for m in listener.of_type("ODOMETRY")] == [x.stamp_ns // 1000 for x in f[:3] + f[6:8]]
+    assert final["health"] == "ok"
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")  # the injected death
+def test_a_dead_estimator_thread_is_restarted_and_after_too_many_deaths_the_process_reports_failed(tmp_path, flight):
+    f = flight
+    # SystemExit is no Exception: it ends the estimator thread, as a bug in the loop itself would
+    payloads = [_frame_bytes(x) for x in f[:6]]
+    _, final, listener, statuses, _ = _run(tmp_path, payloads, ZENOH_PORT + 8, MAVLINK_PORT + 8, 0.4,
+                                           wrap=lambda odo: FailsOn(odo, [f[2].stamp_ns], SystemExit))
+    assert final["frames"]["estimator_restarts"] == 1 and final["health"] == "ok"
+    assert [m["time_usec"] for m in listener.of_type("ODOMETRY")][-1] == f[5].stamp_ns // 1000
+    cfg = _cfg(ZENOH_PORT + 9, MAVLINK_PORT + 9, "runtime.max_restarts=0")
+    process = OnboardProcess(cfg, FailsOn(StereoOdometry(cfg), [f[0].stamp_ns], SystemExit)).start()
+    try:
+        pub = Publisher(ZENOH_PORT + 9)
+        pub.send(_frame_bytes(f[0]))
+        assert process.failed.wait(10)
+        assert process.status()["health"].startswith("failed: the estimator thread died")
+        pub.close()
+    finally:
+        process.stop()
+
+
+def test_a_burst_faster_than_compute_is_taken_newest_first_and_the_rest_counted(tmp_path, flight):
     payloads = [_frame_bytes(x) for x in flight[:24]]
-    _, final, listener, _, _ = _run(tmp_path, payloads, ZENOH_PORT + 2, MAVLINK_PORT + 2, 0.0, "runtime.queue_frames=2")
+    # a generous age limit: this test is about which frame is taken, the next one about stale poses
+    _, final, listener, _, _ = _run(tmp_path, payloads, ZENOH_PORT + 2, MAVLINK_PORT + 2, 0.0, "runtime.queue_frames=8",
+                                    "mavlink.max_age_ms=60000")
     counts = final["frames"]
     assert counts["received"] == 24
-    assert counts["dropped_queue"] > 0
     assert counts["processed"] + counts["dropped_queue"] == 24
     stamps = [m["time_usec"] for m in listener.of_type("ODOMETRY")]
-    assert stamps == sorted(stamps) and stamps[-1] == flight[23].stamp_ns // 1000  # the newest frame got a pose
+    # the first frame (the first keyframe: networks and stereo depth) takes longer than the whole burst, so once it is
+    # done the estimator jumps to the newest frame, not to the next in line
+    assert stamps[0] == flight[0].stamp_ns // 1000 and stamps[-1] == flight[23].stamp_ns // 1000
+    assert len(stamps) <= 3 and counts["dropped_queue"] >= 21
+
+
+def test_a_pose_older_than_the_limit_is_withheld_and_counted(tmp_path, flight):
+    payloads = [_frame_bytes(x) for x in flight[:6]]
+    # 1 ms: the first keyframe (networks and stereo depth) is always older than that when it is ready
+    _, final, listener, statuses, _ = _run(tmp_path, payloads, ZENOH_PORT + 6, MAVLINK_PORT + 6, 0.12,
+                                           "mavlink.max_age_ms=1")
+    counts = final["frames"]
+    odo = listener.of_type("ODOMETRY")
+    assert counts["withheld_stale"] >= 1 and counts["processed"] == 6
+    assert len(odo) == 6 - counts["withheld_stale"]
+    assert flight[0].stamp_ns // 1000 not in [m["time_usec"] for m in odo]
+    assert final["pose_age"]["max_ms"] > 1 and final["pose_age"]["from"] == "arrival"  # replayed stamps
+    records = read_flight_log(tmp_path / "onboard.mcap")["/slam/odometry"]
+    assert sum(r["withheld_stale"] for r in records) == counts["withheld_stale"]
+    assert any(r.startswith("late:") for s in statuses for r in s["degraded"])
 
 
 def test_a_forced_reinitialisation_increments_the_reset_counter(tmp_path, flight):

@@ -142,7 +142,7 @@ def _cmd_onboard(a) -> int:
     print(f"onboard: listening on {cfg.zenoh.prefix}/camera/stereo (zenoh {cfg.zenoh.mode}, listen {cfg.zenoh.listen}, "
           f"connect {cfg.zenoh.connect}); MAVLink to {cfg.mavlink.connection}; log {a.log}", flush=True)
     print("onboard: ready", flush=True)
-    while not stop.wait(a.print_every):
+    while not stop.wait(a.print_every) and not process.failed.is_set():
         st = process.status()
         f = st["frames"]
         print(f"onboard: {st['tracking']}; frames received {f['received']}, processed {f['processed']}, dropped "
@@ -150,6 +150,9 @@ def _cmd_onboard(a) -> int:
               f"{st['latency_receive_to_mavlink']['p50_ms']} ms", flush=True)
     final = process.stop()
     print("onboard: stopped; final status " + json.dumps(final), flush=True)
+    if process.failed.is_set():
+        print(f"onboard: {final['health']}; exiting with 3 for the supervisor to restart the process", flush=True)
+        return 3
     return 0
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Optional
 
 import cv2
 import numpy as np
@@ -137,8 +138,8 @@ class AlikedExtractor:
         self.cfg = cfg
         self.session = _session(models_dir / f"aliked-n16-k{cfg.max_keypoints}.onnx", _threads(cfg.threads))
 
-    def extract(self, image: np.ndarray, with_descriptor_map: bool = False) -> Features:
-        """image: (H, W) gray or (H, W, 3) RGB, uint8 or float in [0, 1], any size (resized by
+    def extract(self, image: np.ndarray, with_descriptor_map: bool = False, scale: Optional[float] = None) -> Features:
+        """image: (H, W) gray or (H, W, 3) RGB, uint8 or float in [0, 1], any size (resized by ``scale``, default
         ``cfg.detect_scale``, then padded to multiples of 32 by edge replication around the centre, as kornia
         does). Keypoints come back in the pixels of ``image``."""
         if image.ndim == 2:
@@ -146,7 +147,7 @@ class AlikedExtractor:
         if image.ndim != 3 or image.shape[2] != 3:
             raise ValueError(f"expected a (H, W) or (H, W, 3) image, got shape {image.shape}")
         full_height, full_width = image.shape[:2]
-        scale = self.cfg.detect_scale
+        scale = self.cfg.detect_scale if scale is None else scale
         if scale != 1.0:
             size = (max(1, round(full_width * scale)), max(1, round(full_height * scale)))
             image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)

@@ -5,21 +5,34 @@
   clouds when inliers are few).
 - Frames between keyframes: the keyframe's 3D points are tracked frame to frame by KLT (the search
   starts at their projection under a constant-velocity guess, in time: frames dropped upstream make
-  the step longer) and the pose is PnP against the
-  keyframe; no network and no stereo depth on these frames.
-- A new keyframe when the tracked points fall under ``min_tracked`` / ``min_tracked_ratio``, or
-  the camera moved ``max_translation_m`` / ``max_rotation_deg`` from the keyframe. With
-  ``async_keyframes`` (default) the frame's KLT pose goes out at once and the keyframe is built in
-  a background thread (posed by LightGlue + PnP when that is strong and agrees); later frames keep
-  tracking the old keyframe until it is ready, and wait for it when fewer than ``wait_tracked``
-  (default ``min_tracked``) points are left. When the KLT pose itself is weak (fewer than
-  ``prior_pose.min_inliers`` inliers) the keyframe is made at once: LightGlue + PnP, else the KLT
-  pose if there is one, else GICP of the two depth clouds (last: along a street GICP slides, PnP
-  on a few points does not).
-- Loss: no pose, a pose of quality under ``min_quality``, or a jump over ``max_step_m`` (per frame
-  interval of ``rig.rate_hz``: a gap of dropped frames allows a longer step). The
-  odometry then re-initialises at the frame (constant-velocity guess, a new keyframe) and counts
-  it in ``reset_counter`` (MAVLink ODOMETRY's reset_counter).
+  the step longer) and the pose is PnP against the keyframe; no network and no stereo depth on
+  these frames.
+- A new keyframe when the keyframe's own points tracked fall under ``min_tracked`` /
+  ``min_tracked_ratio``, the camera moved ``max_translation_m`` / ``max_rotation_deg`` from the
+  keyframe, or the KLT pose is weak (fewer than ``prior_pose.min_inliers`` inliers).
+
+Two ways to make keyframes:
+
+- ``async_keyframes`` (default, the onboard process): the frame path never waits and never runs a
+  network. The frame's KLT pose goes out at once and the keyframe (ALIKED, dense depth, LightGlue +
+  PnP against the previous keyframe when that is strong and agrees) is built in a background thread
+  at lower priority; frames keep tracking the old keyframe until it is ready. When the tracked
+  points thin out (under ``tracker_min_points``) the frame path adds Shi-Tomasi corners with a
+  sparse stereo depth (``sparse_stereo.py``, about a millisecond) to the keyframe's points. When
+  KLT from the previous frame gives no pose, KLT straight from the keyframe's image is tried; when
+  that fails too, tracking is lost: a corner keyframe at the constant-velocity guess, counted in
+  ``reset_counter``, and a learned keyframe of the same frame built in the background.
+  :class:`KeyframeBudget` cuts the keyframes' cost when the frame path falls behind (frames missing
+  between the ones it gets); ``degraded()`` says so.
+- inline (``async_keyframes: false``, the offline benchmark: figures free of thread timing): the
+  keyframe is made in the frame's own call. When the KLT pose is weak: LightGlue + PnP against the
+  keyframe, else the KLT pose if there is one, else GICP of the two depth clouds (last: along a
+  street GICP slides, PnP on a few points does not).
+
+Loss: no pose, a pose of quality under ``min_quality``, or a jump over ``max_step_m`` (per frame
+interval of ``rig.rate_hz``: a gap of dropped frames allows a longer step). The odometry then
+re-initialises at the frame (constant-velocity guess, a new keyframe) and counts it in
+``reset_counter`` (MAVLink ODOMETRY's reset_counter).
 
 Frames: poses are ``T_world_cam`` of the rectified left camera (OpenCV axes); the world is the
 first frame's camera unless ``initial_pose`` says otherwise.
@@ -27,6 +40,7 @@ first frame's camera unless ``initial_pose`` says otherwise.
 
 from __future__ import annotations
 
+import collections
 import os
 import threading
 import time
@@ -34,6 +48,7 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Optional
 
+import cv2
 import numpy as np
 
 from ..config import Config
@@ -45,6 +60,7 @@ from ..io.frames import StereoFrame
 from .features import REPO_MODELS, AlikedExtractor, Features, LightGlueMatcher
 from .klt import KltTracker
 from .prior_pose import PriorPose, register_depth, solve_pnp
+from .sparse_stereo import sparse_stereo_depth
 
 
 MAX_EXTRAPOLATION_S = 1.0  # a longer gap between frames is bridged by one second of constant velocity
@@ -75,10 +91,10 @@ class OdometryResult:
 class _Keyframe:
     image: np.ndarray  # gray (H, W) uint8
     T_world_cam: np.ndarray
-    depth: np.ndarray  # (H, W) float32 m, 0 = invalid
+    depth: Optional[np.ndarray]  # (H, W) float32 m, 0 = invalid; None for a corner keyframe (no dense depth)
     features: Features  # the N keypoints that have stereo depth (what later frames are matched to)
-    points: np.ndarray  # (N, 3) their keyframe-camera points
-    uv: np.ndarray  # (N, 2) their pixels
+    points: np.ndarray  # (N + M, 3) keyframe-camera points: the N keypoints', then M corners the tracker added
+    uv: np.ndarray  # (N, 2) the keypoints' pixels in the keyframe image
 
 
 @dataclass
@@ -101,6 +117,69 @@ class OdometryStats:
 
     def add(self, stage: str, seconds: float) -> None:
         self.stage_s[stage] = self.stage_s.get(stage, 0.0) + seconds
+
+
+class KeyframeBudget:
+    """How much a background keyframe may cost, from how far the frame path falls behind: the share of frames
+    missing between the frames it gets (by their stamps and ``rig.rate_hz``) over the last ``WINDOW_S``.
+
+    level 0 (share under ``RAISE[0]``): as configured. Level 1: ALIKED at ``SCALE[1]`` of its configured scale,
+    LightGlue only for keyframes made because the KLT pose is weak. Level 2 (share over ``RAISE[1]``): ALIKED at
+    ``SCALE[2]``, and keyframes made at ``SPACING[2]`` times the configured distance and rotation. A level is left
+    once the share stayed under ``LOWER`` for a whole window.
+    """
+
+    WINDOW_S = 3.0
+    RAISE = (0.10, 0.30)
+    LOWER = 0.03
+    SCALE = (1.0, 0.8, 0.6)
+    SPACING = (1.0, 1.0, 1.5)
+
+    def __init__(self, rate_hz: float, detect_scale: float) -> None:
+        self.rate_hz = rate_hz
+        self.detect_scale = detect_scale
+        self.level = 0
+        self.share = 0.0
+        self._frames: collections.deque[tuple[float, int]] = collections.deque()  # (stamp s, frames missing before)
+        self._calm_since: Optional[float] = None
+        self.changes = 0
+
+    def observe(self, stamp_ns: int, gap_s: float) -> None:
+        """A frame that reached the tracker ``gap_s`` after the previous one."""
+        t = stamp_ns / 1e9
+        self._frames.append((t, max(0, int(round(gap_s * self.rate_hz)) - 1)))
+        while self._frames and self._frames[0][0] < t - self.WINDOW_S:
+            self._frames.popleft()
+        missing = sum(m for _, m in self._frames)
+        self.share = missing / (missing + len(self._frames))
+        level = 2 if self.share > self.RAISE[1] else 1 if self.share > self.RAISE[0] else 0
+        if level > self.level:
+            self.level, self._calm_since = level, None
+            self.changes += 1
+        elif self.level and self.share < self.LOWER:
+            self._calm_since = t if self._calm_since is None else self._calm_since
+            if t - self._calm_since >= self.WINDOW_S:
+                self.level, self._calm_since = self.level - 1, None
+                self.changes += 1
+        else:
+            self._calm_since = None
+
+    def aliked_scale(self) -> float:
+        return max(0.25, self.detect_scale * self.SCALE[self.level])
+
+    def lightglue(self, reason: str) -> bool:
+        """Whether a keyframe made for ``reason`` is posed by LightGlue + PnP (else at its KLT pose)."""
+        return self.level == 0 or reason == "weak klt"
+
+    def spacing(self) -> float:
+        return self.SPACING[self.level]
+
+    def reasons(self) -> list[str]:
+        if not self.level:
+            return []
+        return [f"keyframes cut back: level {self.level} (ALIKED at scale {self.aliked_scale():.2f}, LightGlue only "
+                f"when KLT is weak{', keyframes %.1fx farther apart' % self.spacing() if self.spacing() > 1 else ''})"
+                f": {100 * self.share:.0f} % of frames missed in the last {self.WINDOW_S:g} s"]
 
 
 def _lower_thread_priority() -> None:
@@ -155,7 +234,11 @@ class StereoOdometry:
         self._gap_s = 0.0  # time from the previous frame to the one in work
         self._velocity = np.zeros(6)  # se(3) twist per second of the last step, camera frame (constant velocity)
         self._background: Optional[Future] = None  # a keyframe being built (async_keyframes)
+        self._background_generation = 0  # the generation it was started in (a loss starts a new one)
+        self._generation = 0
         self._stats_lock = threading.Lock()
+        self.budget = KeyframeBudget(cfg.rig.rate_hz, cfg.features.detect_scale)
+        self._calibration = calibration
 
     # -- public -------------------------------------------------------------------------------
     def process(self, frame: StereoFrame) -> OdometryResult:
@@ -169,30 +252,52 @@ class StereoOdometry:
         self._adopt_background_keyframe(wait=False)
         kf = self._keyframe
         self._gap_s = max(frame.stamp_ns - self._last_stamp_ns, 0) / 1e9
+        self.budget.observe(frame.stamp_ns, self._gap_s)
         guess = self._last @ se3_exp(self._velocity * min(self._gap_s, MAX_EXTRAPOLATION_S))
         klt, tracked = self._track_frame(gray, inverse(kf.T_world_cam) @ guess)
+        if self.cfg.odometry.async_keyframes:
+            return self._track_never_waiting(frame, gray, guess, klt, tracked, start)
+        return self._track_inline(frame, gray, guess, klt, tracked, start)
+
+    def degraded(self) -> list[str]:
+        """Why the odometry runs degraded now (empty when it does not): see :class:`KeyframeBudget`."""
+        return self.budget.reasons()
+
+    def _track_never_waiting(self, frame: StereoFrame, gray: np.ndarray, guess: np.ndarray,
+                             klt: Optional[PriorPose], tracked: int, start: float) -> OdometryResult:
+        """``async_keyframes``: the frame's pose from KLT alone (no network, no dense depth, no wait); a keyframe due
+        is started in the background, thinning tracks get corners."""
+        kf = self._keyframe
+        if klt is None or not self._acceptable(klt):
+            # the frame-to-frame chain lost its points: straight from the keyframe image, searched from the guess
+            klt, tracked = self._track_frame(gray, inverse(kf.T_world_cam) @ guess, from_keyframe=True)
+            if klt is None or not self._acceptable(klt):
+                return self._reinitialise_from_corners(frame, gray, guess, start)
+        T_world_cam = kf.T_world_cam @ klt.T_kf_cur
+        reason = "weak klt" if klt.inliers < self.cfg.prior_pose.min_inliers else \
+            self._keyframe_reason(klt.T_kf_cur, self._keyframe_points_tracked(), self.budget.spacing())
+        started = reason is not None and self._background is None
+        if started:
+            self._count_reason(reason)
+            self._start_background_keyframe(frame, gray, kf, T_world_cam, reason)
+        if tracked < self.cfg.odometry.tracker_min_points:
+            self._timed("corners", self._add_corners, frame, gray, klt.T_kf_cur)
+        return self._result(frame, T_world_cam, klt.quality, "klt", started, klt.inliers, start, tracked)
+
+    def _track_inline(self, frame: StereoFrame, gray: np.ndarray, guess: np.ndarray, klt: Optional[PriorPose],
+                      tracked: int, start: float) -> OdometryResult:
+        """Keyframes made in this call (``async_keyframes: false``)."""
+        kf = self._keyframe
         klt_ok = klt is not None and self._acceptable(klt)
         klt_pose = kf.T_world_cam @ klt.T_kf_cur if klt_ok else None
         if klt_ok and klt.inliers >= self.cfg.prior_pose.min_inliers:
             reason = self._keyframe_reason(klt.T_kf_cur, tracked)
             if reason is None:
                 return self._result(frame, klt_pose, klt.quality, "klt", False, klt.inliers, start, tracked)
-            if self.cfg.odometry.async_keyframes:
-                # the KLT pose goes out now; the keyframe (ALIKED, depth, LightGlue) is built in the background
-                if self._background is None:
-                    self._count_reason(reason)
-                    self._background = self._executor.submit(self._background_keyframe, frame, gray, kf, klt_pose)
-                    return self._result(frame, klt_pose, klt.quality, "klt", True, klt.inliers, start, tracked)
-                o = self.cfg.odometry
-                if tracked < (o.min_tracked if o.wait_tracked is None else o.wait_tracked):
-                    self._adopt_background_keyframe(wait=True)  # frames outran the worker: let it finish first
-                return self._result(frame, klt_pose, klt.quality, "klt", False, klt.inliers, start, tracked)
         else:
             reason = "weak klt"
         self._count_reason(reason)
         # a keyframe now: LightGlue + PnP against the keyframe, else the KLT pose, else GICP, else lost
-        if self._adopt_background_keyframe(wait=True):
-            kf = self._keyframe
         features = self._timed("aliked", self.extractor.extract, frame.left)
         depth = self._depth(frame)
         candidates = []  # (T_world_cam, PriorPose) in order of preference
@@ -232,19 +337,26 @@ class StereoOdometry:
             self.stats.add(stage, time.perf_counter() - t)
         return out
 
-    def _background_keyframe(self, frame: StereoFrame, gray: np.ndarray, kf: _Keyframe,
-                             T_world_klt: np.ndarray) -> _Keyframe:
-        """Worker thread: the keyframe of ``frame``, posed by LightGlue + PnP against ``kf`` when that is strong
-        and agrees with the KLT pose, else at the KLT pose."""
-        features = self._timed("aliked", self.extractor.extract, frame.left)
+    def _start_background_keyframe(self, frame: StereoFrame, gray: np.ndarray, kf: _Keyframe,
+                                   T_world_klt: np.ndarray, reason: str) -> None:
+        self._background_generation = self._generation
+        self._background = self._executor.submit(self._background_keyframe, frame, gray, kf, T_world_klt, reason,
+                                                 self.budget.aliked_scale(), self.budget.lightglue(reason))
+
+    def _background_keyframe(self, frame: StereoFrame, gray: np.ndarray, kf: _Keyframe, T_world_klt: np.ndarray,
+                             reason: str, scale: float, lightglue: bool) -> _Keyframe:
+        """Worker thread: the keyframe of ``frame`` (ALIKED at ``scale``), posed by LightGlue + PnP against ``kf`` when
+        ``lightglue`` and that is strong and agrees with the KLT pose, else at the KLT pose."""
+        features = self._timed("aliked", self.extractor.extract, frame.left, scale=scale)
         depth = self._depth(frame)
-        lg = self._lightglue_pnp(kf, features)
         T = T_world_klt
-        if lg is not None and lg.inliers >= self.cfg.prior_pose.min_inliers and \
-                lg.quality >= self.cfg.odometry.min_quality:
-            T_lg = kf.T_world_cam @ lg.T_kf_cur
-            if np.linalg.norm(T_lg[:3, 3] - T_world_klt[:3, 3]) < self.cfg.odometry.max_step_m:
-                T = T_lg
+        if lightglue and len(kf.features):
+            lg = self._lightglue_pnp(kf, features)
+            if lg is not None and lg.inliers >= self.cfg.prior_pose.min_inliers and \
+                    lg.quality >= self.cfg.odometry.min_quality:
+                T_lg = kf.T_world_cam @ lg.T_kf_cur
+                if np.linalg.norm(T_lg[:3, 3] - T_world_klt[:3, 3]) < self.cfg.odometry.max_step_m:
+                    T = T_lg
         return self._new_keyframe(gray, T, features, depth)
 
     def _adopt_background_keyframe(self, wait: bool) -> bool:
@@ -258,6 +370,8 @@ class StereoOdometry:
         except Exception as e:  # a failed background keyframe is dropped: tracking goes on with the old one
             log.warning("odometry: building a keyframe failed: %s", e)
             return False
+        if self._background_generation != self._generation:  # started before a loss: its pose chain is gone
+            return False
         self._keyframe = keyframe
         self._track = _Track(keyframe.image, np.arange(len(keyframe.points)), keyframe.uv.astype(np.float32))
         self.stats.keyframes += 1
@@ -266,10 +380,14 @@ class StereoOdometry:
     def _depth(self, frame: StereoFrame) -> np.ndarray:
         return self._timed("depth", self.stereo.compute, frame.left, frame.right).depth
 
-    def _track_frame(self, gray: np.ndarray, T_kf_guess: np.ndarray) -> tuple[Optional[PriorPose], int]:
-        """KLT of the keyframe points from the previous frame (search started at their projection under the
-        constant-velocity guess) + PnP against the keyframe. Keeps the PnP inliers as the tracks."""
+    def _track_frame(self, gray: np.ndarray, T_kf_guess: np.ndarray,
+                     from_keyframe: bool = False) -> tuple[Optional[PriorPose], int]:
+        """KLT of the keyframe points from the previous frame (``from_keyframe``: the keyframe's keypoints from its own
+        image; the search starts at their projection under the constant-velocity guess) + PnP against the keyframe.
+        Keeps the PnP inliers as the tracks."""
         kf, track = self._keyframe, self._track
+        if from_keyframe:
+            track = _Track(kf.image, np.arange(len(kf.uv)), kf.uv.astype(np.float32))
         T_guess_kf = inverse(T_kf_guess)
         predicted = kf.points[track.ids] @ T_guess_kf[:3, :3].T + T_guess_kf[:3, 3]
         in_front = predicted[:, 2] > 0.1
@@ -294,18 +412,52 @@ class StereoOdometry:
         return prior.quality >= self.cfg.odometry.min_quality and not self._jumped(self._keyframe.T_world_cam
                                                                                     @ prior.T_kf_cur)
 
-    def _keyframe_reason(self, T_kf_cur: np.ndarray, tracked: int) -> Optional[str]:
-        """Why the frame at ``T_kf_cur`` (from the keyframe) with ``tracked`` points needs a keyframe; None if not."""
+    def _keyframe_reason(self, T_kf_cur: np.ndarray, tracked: int, spacing: float = 1.0) -> Optional[str]:
+        """Why the frame at ``T_kf_cur`` (from the keyframe) with ``tracked`` of the keyframe's keypoints needs a
+        keyframe; None if not. spacing: the distance and rotation thresholds times this."""
         o = self.cfg.odometry
         if tracked < o.min_tracked:
             return "few tracked"
-        if tracked < o.min_tracked_ratio * len(self._keyframe.points):
+        if tracked < o.min_tracked_ratio * len(self._keyframe.uv):
             return "tracked ratio"
-        if np.linalg.norm(T_kf_cur[:3, 3]) > o.max_translation_m:
+        if np.linalg.norm(T_kf_cur[:3, 3]) > o.max_translation_m * spacing:
             return "translation"
-        if rotation_angle_deg(T_kf_cur[:3, :3]) > o.max_rotation_deg:
+        if rotation_angle_deg(T_kf_cur[:3, :3]) > o.max_rotation_deg * spacing:
             return "rotation"
         return None
+
+    def _keyframe_points_tracked(self) -> int:
+        """How many of the keyframe's own keypoints (not the corners added since) are still tracked."""
+        return int((self._track.ids < len(self._keyframe.uv)).sum())
+
+    def _add_corners(self, frame: StereoFrame, gray: np.ndarray, T_kf_cur: np.ndarray,
+                     depth_hint_m: Optional[float] = None) -> None:
+        """Shi-Tomasi corners of this frame away from the tracked points, with a sparse stereo depth (searched from the
+        tracked points' median depth, else ``depth_hint_m``), added to the keyframe's points (moved into its frame
+        by ``T_kf_cur``) and to the tracks."""
+        o = self.cfg.odometry
+        kf, track = self._keyframe, self._track
+        mask = np.full(gray.shape, 255, np.uint8)
+        for u, v in np.rint(track.uv).astype(int):
+            cv2.circle(mask, (int(u), int(v)), o.corner_spacing_px, 0, -1)
+        corners = cv2.goodFeaturesToTrack(gray, o.tracker_new_corners, 0.01, o.corner_spacing_px, mask=mask,
+                                          blockSize=7)
+        if corners is None:
+            return
+        uv = corners.reshape(-1, 2).astype(np.float32)
+        T_cur_kf = inverse(T_kf_cur)
+        z = (kf.points[track.ids] @ T_cur_kf[:3, :3].T + T_cur_kf[:3, 3])[:, 2]
+        z = np.median(z[z > 0]) if (z > 0).any() else depth_hint_m
+        guess = self.intrinsics.fx * self._calibration.baseline_m / float(z) if z else 0.0
+        depth = sparse_stereo_depth(gray, to_gray(frame.right), uv, self._calibration,
+                                    self.cfg.odometry.max_point_depth_m, guess, self.klt)
+        keep = depth > 0
+        if not keep.any():
+            return
+        p_cur = self.intrinsics.unproject(uv[keep].astype(np.float64), depth[keep])
+        ids = len(kf.points) + np.arange(len(p_cur))
+        kf.points = np.vstack([kf.points, p_cur @ T_kf_cur[:3, :3].T + T_kf_cur[:3, 3]])
+        self._track = _Track(gray, np.concatenate([track.ids, ids]), np.vstack([track.uv, uv[keep]]))
 
     def _count_reason(self, reason: str) -> None:
         with self._stats_lock:
@@ -346,6 +498,22 @@ class StereoOdometry:
         """Tracking lost: a new keyframe at the constant-velocity guess, counted in ``reset_counter``."""
         self.reset_counter += 1
         self._make_keyframe(frame, gray, guess, features=features, depth=depth)
+        return self._result(frame, guess, -1.0, "lost", True, 0, start)
+
+    def _reinitialise_from_corners(self, frame: StereoFrame, gray: np.ndarray, guess: np.ndarray,
+                                   start: float) -> OdometryResult:
+        """Tracking lost without waiting: a keyframe of corners with sparse stereo depth at the constant-velocity guess
+        (counted in ``reset_counter``), and this frame's learned keyframe started in the background."""
+        self.reset_counter += 1
+        self._generation += 1  # a keyframe still being built belongs to the lost chain
+        previous = self._keyframe
+        depth_hint = float(np.median(previous.points[:, 2])) if len(previous.points) else None
+        self._keyframe = _Keyframe(gray, guess, None, previous.features.select(np.zeros(0, int)), np.zeros((0, 3)),
+                                   np.zeros((0, 2)))
+        self._track = _Track(gray, np.zeros(0, int), np.zeros((0, 2), np.float32))
+        self._timed("corners", self._add_corners, frame, gray, np.eye(4), depth_hint)
+        self._background = None
+        self._start_background_keyframe(frame, gray, self._keyframe, guess, "lost")
         return self._result(frame, guess, -1.0, "lost", True, 0, start)
 
     def _result(self, frame: StereoFrame, T_world_cam: np.ndarray, quality: float, method: str,

@@ -15,19 +15,21 @@ Pose, key ``<prefix>/slam/pose``::
 
 Status, key ``<prefix>/slam/status``: UTF-8 JSON object with ``"version": 1``.
 
-Decoding raises :class:`MessageError` on a wrong magic, version, size or content; receivers count
-those and go on.
+Decoding raises :class:`MessageError` on a wrong magic, version, size or content (the image decoders'
+own errors included), and :class:`FrameSizeError` (a MessageError) for a frame of another size than
+the receiver's rig, found in the header before any image is decoded; receivers count those and go on.
 """
 from __future__ import annotations
 
 import json
 import struct
 from dataclasses import dataclass
+from typing import Optional
 
 import numpy as np
 
 from ..io.errors import DatasetError
-from ..io.images import decode_image, encode_png
+from ..io.images import PNG_SIGNATURE, decode_image, encode_png
 
 VERSION = 1
 _FRAME = struct.Struct("<4sBBHqIHHBBxxII")
@@ -38,6 +40,10 @@ TRACKING_STATES = {0: "lost", 1: "ok", 2: "recovering"}
 
 class MessageError(ValueError):
     """A message that cannot be decoded (wrong magic, version, size or content)."""
+
+
+class FrameSizeError(MessageError):
+    """A well-formed stereo frame of another image size or channel count than expected."""
 
 
 @dataclass
@@ -81,13 +87,17 @@ def _check_header(data: bytes, size: int, magic: bytes, what: str) -> None:
         raise MessageError(f"{what}: wire version {data[4]}, this build reads version {VERSION}")
 
 
-def decode_frame(data: bytes) -> FrameMessage:
+def decode_frame(data: bytes, expect: Optional[tuple[int, int, int]] = None) -> FrameMessage:
+    """Bytes -> :class:`FrameMessage`. expect: (width, height, channels) of the receiver's rig; a frame of another
+    size raises :class:`FrameSizeError` before its images are decoded (a forged size costs nothing)."""
     _check_header(data, _FRAME.size, b"LSGF", "stereo frame")
     _, _, enc, _, stamp, calib_id, w, h, c, _, nl, nr = _FRAME.unpack_from(data)
     if enc not in ENCODINGS.values() or c not in (1, 3) or w == 0 or h == 0:
         raise MessageError(f"stereo frame: bad header (encoding {enc}, {w}x{h}x{c})")
     if len(data) != _FRAME.size + nl + nr:
         raise MessageError(f"stereo frame: {len(data)} bytes, header says {_FRAME.size + nl + nr}")
+    if expect is not None and (w, h, c) != tuple(expect):
+        raise FrameSizeError(f"frame {stamp}: {w}x{h}x{c}, the rig is {expect[0]}x{expect[1]}x{expect[2]}")
     shape = (h, w) if c == 1 else (h, w, c)
     if enc == 0:
         if nl != h * w * c or nr != h * w * c:
@@ -96,12 +106,16 @@ def decode_frame(data: bytes) -> FrameMessage:
         imgs = [np.frombuffer(data, np.uint8, count=n, offset=o).reshape(shape)
                 for o, n in ((_FRAME.size, nl), (_FRAME.size + nl, nr))]
     else:
+        parts = (("left", data[_FRAME.size:_FRAME.size + nl]), ("right", data[_FRAME.size + nl:]))
+        for side, b in parts:
+            if b[:8] != PNG_SIGNATURE:
+                raise MessageError(f"stereo frame {stamp}: the {side} image is not a PNG ({len(b)} bytes)")
         try:
-            imgs = [decode_image(b, c, f"stereo frame {stamp}")
-                    for b in (data[_FRAME.size:_FRAME.size + nl], data[_FRAME.size + nl:])]
+            imgs = [decode_image(b, c, f"stereo frame {stamp} {side} image", size=(w, h))
+                    for side, b in parts]
         except DatasetError as e:
             raise MessageError(str(e)) from None
-        if any(i.shape != shape for i in imgs):
+        if any(i.shape != shape for i in imgs):  # a gray PNG decoded as color, or the reverse
             raise MessageError(f"stereo frame: decoded images {[i.shape for i in imgs]}, header says {shape}")
     return FrameMessage(int(stamp), imgs[0], imgs[1], int(calib_id))
 

@@ -4,13 +4,20 @@ Threads, so that receiving never waits for compute:
 
 - Zenoh's callback runs in Zenoh's own receiving thread (not handed to a Python thread: one wake-up
   less per frame; with ``zenoh.realtime_priority`` that thread is SCHED_FIFO, see ``realtime.py``)
-  and only appends the raw message to a bounded :class:`FrameQueue`. Drop policy:
-  keep the newest; when the queue is full the oldest waiting frame is dropped and counted
+  and only appends the raw message to a bounded :class:`FrameQueue`. Newest first: when the
+  estimator is free it takes the newest frame and the older ones waiting are dropped and counted
   (``dropped_queue``): the autopilot wants the latest pose, not a backlog.
-- The estimator thread decodes (a corrupt message, a frame of the wrong size or a stamp not after
-  the previous one is skipped and counted, with the reason in the status), runs the estimator and
-  sends the pose at once: ODOMETRY over MAVLink (a datagram or a serial write; no thread hand-off
-  between the estimate and the autopilot) and the pose on Zenoh, both at real-time priority.
+- The estimator thread decodes (a corrupt message, a frame of the wrong size, checked before its
+  images are decoded, or a stamp not after the previous one is skipped and counted, with the reason
+  in the status), runs the estimator and sends the pose at once: ODOMETRY over MAVLink (a datagram
+  or a serial write; no thread hand-off between the estimate and the autopilot) and the pose on
+  Zenoh, both at real-time priority. A pose older than ``mavlink.max_age_ms`` when it is ready is
+  not sent to the autopilot (counted in ``withheld_stale``). Whatever one frame raises is caught,
+  logged (the first of each kind, then every 100th) and counted, and the next frame is processed.
+- A watchdog (the status thread) restarts the estimator thread if it ever dies, and counts it;
+  after ``runtime.max_restarts`` the status says ``failed`` and :attr:`OnboardProcess.failed` is
+  set, so that ``lsg onboard`` exits non-zero for its supervisor to restart it: never a live
+  process that has stopped sending poses.
 - The recorder thread writes the flight log and sends HEARTBEAT; the status (counters, tracking
   state, latency) goes out at ``runtime.status_hz``.
 
@@ -39,7 +46,7 @@ from ..io.errors import log
 from ..io.frames import StereoFrame
 from .flight_log import FlightLog
 from .mavlink_out import BodyOdometry, MavlinkSender, mavlink_quality
-from .messages import MessageError, PoseMessage, decode_frame, encode_pose, encode_status
+from .messages import FrameSizeError, MessageError, PoseMessage, decode_frame, encode_pose, encode_status
 from .realtime import RealtimeSection, promote_zenoh_threads, zenoh_thread_policies
 from .transport import keys, open_session
 
@@ -57,7 +64,12 @@ class Received:
 
 
 class FrameQueue:
-    """Bounded, thread-safe, keep-newest queue of received frames."""
+    """Bounded, thread-safe, newest-first queue of received frames.
+
+    ``get`` hands out the newest frame and drops the older ones waiting (counted in ``dropped``): a frame that
+    waited behind a newer one would only give the autopilot an older pose later. When the queue is full, ``put``
+    drops the oldest (counted too), so memory stays bounded whatever the sender does.
+    """
 
     def __init__(self, capacity: int) -> None:
         self._items: collections.deque[Received] = collections.deque()
@@ -74,10 +86,16 @@ class FrameQueue:
             self._cond.notify()
 
     def get(self, timeout: float) -> Optional[Received]:
+        """The newest frame (None after ``timeout`` s without one); the older ones are dropped."""
         with self._cond:
             if not self._items:
                 self._cond.wait(timeout)
-            return self._items.popleft() if self._items else None
+            if not self._items:
+                return None
+            newest = self._items.pop()
+            self.dropped += len(self._items)
+            self._items.clear()
+            return newest
 
     def __len__(self) -> int:
         with self._cond:
@@ -108,6 +126,7 @@ class OnboardProcess:
     """Runs an estimator on the frames of ``<prefix>/camera/stereo``; see the module docstring."""
 
     SKIP_KINDS = ("corrupt", "wrong_size", "out_of_order", "estimator_error")
+    STAMP_CLOCK_TOLERANCE_NS = 5_000_000_000  # stamps this close to the wall clock are taken as on this computer's clock
 
     def __init__(self, cfg: Config, estimator: Estimator, log_path: Optional[str | Path] = None,
                  session=None) -> None:
@@ -123,12 +142,19 @@ class OnboardProcess:
         self.session = session or open_session(cfg.zenoh)
         self.keys = keys(cfg.zenoh.prefix)
         self.flight_log = FlightLog(log_path, {"config": str(cfg.source)}) if log_path else None
-        self.counts = {"received": 0, "processed": 0, **{k: 0 for k in self.SKIP_KINDS}}
+        self.counts = {"received": 0, "processed": 0, **{k: 0 for k in self.SKIP_KINDS}, "withheld_stale": 0,
+                       "estimator_restarts": 0}
         self.last_reason: dict[str, str] = {}
         self.tracking = "waiting for frames"
         self.reset_counter = 0
         self._latency = collections.deque(maxlen=200)  # receive -> MAVLink sent, s
         self._compute = collections.deque(maxlen=200)  # estimator, s
+        self._age = collections.deque(maxlen=200)  # pose age when ready to send (image time -> now), s
+        self._age_max_s = 0.0
+        self._stamp_clock: Optional[str] = None  # 'stamp' (camera on this clock) or 'arrival', from the first frame
+        self.failed = threading.Event()  # the estimator thread died more than runtime.max_restarts times
+        self._degraded_now: list[str] = []  # why the system runs degraded, updated by the status thread
+        self._degraded_counts = (0, 0, 0)  # (dropped, withheld, processed) at the last update
         self._last_receive = 0.0
         self._last_stamp: Optional[int] = None
         self._index = 0
@@ -191,20 +217,22 @@ class OnboardProcess:
         self.queue.put(Received(sample.payload.to_bytes(), time.time_ns()))
 
     def _skip(self, kind: str, reason: str) -> None:
+        """Count a skipped frame; log the first of each kind and then every 100th (a flood stays readable)."""
         self.counts[kind] += 1
         self.last_reason[kind] = reason
-        log.warning("onboard: skipped a frame (%s): %s", kind, reason)
+        n = self.counts[kind]
+        if n == 1 or n % 100 == 0:
+            log.warning("onboard: skipped a frame (%s, %d so far): %s", kind, n, reason)
 
     def _frame(self, item: Received) -> Optional[StereoFrame]:
+        intr = self.calibration.intrinsics
         try:
-            msg = decode_frame(item.payload)
+            msg = decode_frame(item.payload, expect=(intr.width, intr.height, self.cfg.rig.channels))
+        except FrameSizeError as e:
+            self._skip("wrong_size", str(e))
+            return None
         except MessageError as e:
             self._skip("corrupt", str(e))
-            return None
-        intr = self.calibration.intrinsics
-        if msg.left.shape[:2] != (intr.height, intr.width) or (msg.left.ndim == 3) != (self.cfg.rig.channels == 3):
-            self._skip("wrong_size", f"frame {msg.stamp_ns}: {msg.left.shape}, the rig is "
-                                     f"{intr.width}x{intr.height}x{self.cfg.rig.channels}")
             return None
         if self._last_stamp is not None and msg.stamp_ns <= self._last_stamp:
             self._skip("out_of_order", f"frame {msg.stamp_ns} is not after {self._last_stamp}")
@@ -217,34 +245,54 @@ class OnboardProcess:
     def _estimate_loop(self) -> None:
         while not self._stop.is_set():
             item = self.queue.get(timeout=0.1)
-            if item is None:
-                continue
-            t = FrameTimes(item.received_ns, dequeued_ns=time.time_ns())
+            if item is not None:
+                self._process(item)
+
+    def _process(self, item: Received) -> None:
+        """One frame: decode, estimate, send. Nothing it raises leaves this method: a frame that fails is counted
+        (``estimator_error`` with its exception's kind) and the next one is processed."""
+        t = FrameTimes(item.received_ns, dequeued_ns=time.time_ns())
+        stamp = "?"
+        try:
             frame = self._frame(item)
             if frame is None:
-                continue
+                return
+            stamp = frame.stamp_ns
             t.decoded_ns = time.time_ns()
-            try:
-                result = self.estimator.process(frame)
-            except Exception as e:  # an estimator bug must not take the autopilot's pose stream down
-                self._skip("estimator_error", f"frame {frame.stamp_ns}: {type(e).__name__}: {e}")
-                continue
+            result = self.estimator.process(frame)
             t.estimated_ns = time.time_ns()
             self.counts["processed"] += 1
-            body = self._publish_pose(result, t)
-            self._latency.append((t.sent_ns - t.received_ns) / 1e9)
-            self._compute.append((t.estimated_ns - t.decoded_ns) / 1e9)
-            self._outbox.put(("pose", t, result, body))
+            age_s = (t.estimated_ns - self._image_time_ns(frame.stamp_ns, item.received_ns)) / 1e9
+            body = self._publish_pose(result, t, age_s)
+        except Exception as e:  # a bug or a bad frame must not take the autopilot's pose stream down
+            self._skip("estimator_error", f"frame {stamp}: {type(e).__name__}: {e}")
+            return
+        self._latency.append((t.sent_ns - t.received_ns) / 1e9)
+        self._compute.append((t.estimated_ns - t.decoded_ns) / 1e9)
+        self._age.append(age_s)
+        self._age_max_s = max(self._age_max_s, age_s)
+        self._outbox.put(("pose", t, result, body, age_s))
+
+    def _image_time_ns(self, stamp_ns: int, received_ns: int) -> int:
+        """When the frame's image was taken, on this computer's wall clock: its stamp when the camera stamps on this
+        clock (decided on the first frame), else its arrival (a replayed log, a camera on its own clock)."""
+        if self._stamp_clock is None:
+            self._stamp_clock = "stamp" if abs(received_ns - stamp_ns) < self.STAMP_CLOCK_TOLERANCE_NS else "arrival"
+        return stamp_ns if self._stamp_clock == "stamp" else received_ns
 
     # -- publishing ---------------------------------------------------------------------------
-    def _publish_pose(self, r: OdometryResult, t: FrameTimes) -> BodyOdometry:
-        """ODOMETRY to the autopilot, then the pose on Zenoh (stamps ``t``), at ``zenoh.realtime_priority``; returns
-        what went to MAVLink."""
+    def _publish_pose(self, r: OdometryResult, t: FrameTimes, age_s: float) -> Optional[BodyOdometry]:
+        """ODOMETRY to the autopilot unless the pose is older than ``mavlink.max_age_ms`` (then withheld and counted),
+        then the pose on Zenoh (stamps ``t``), at ``zenoh.realtime_priority``; returns what went to MAVLink."""
         lost = r.quality < 0
         self.tracking = "lost" if lost else "ok"
         self.reset_counter = r.reset_counter
         with self._output_priority:
-            body = self.mavlink.send_pose(r.stamp_ns, r.T_world_cam, r.quality, r.reset_counter)
+            body = None
+            if age_s * 1e3 <= self.cfg.mavlink.max_age_ms:
+                body = self.mavlink.send_pose(r.stamp_ns, r.T_world_cam, r.quality, r.reset_counter)
+            else:
+                self.counts["withheld_stale"] += 1
             t.sent_ns = time.time_ns()
             self._pose_pub.put(encode_pose(PoseMessage(r.stamp_ns, r.T_world_cam, max(r.quality, 0.0),
                                                        r.reset_counter, "lost" if lost else "ok")))
@@ -264,13 +312,14 @@ class OnboardProcess:
                 self._record_pose(*payload)
             self.mavlink.heartbeat()
 
-    def _record_pose(self, t: FrameTimes, r: OdometryResult, body: BodyOdometry) -> None:
+    def _record_pose(self, t: FrameTimes, r: OdometryResult, body: Optional[BodyOdometry], age_s: float) -> None:
         if self.flight_log is not None:
+            sent = {} if body is None else {"position_frd": body.position.tolist(), "quaternion_frd":
+                                            body.quaternion.tolist(), "velocity_body": body.velocity.tolist()}
             self.flight_log.pose(r.stamp_ns, r.T_world_cam, {
                 "stamp_ns": r.stamp_ns, "quality": r.quality, "mavlink_quality": mavlink_quality(r.quality),
                 "method": r.method, "keyframe": r.is_keyframe, "inliers": r.inliers, "tracked": r.tracked,
-                "reset_counter": r.reset_counter, "position_frd": body.position.tolist(),
-                "quaternion_frd": body.quaternion.tolist(), "velocity_body": body.velocity.tolist(),
+                "reset_counter": r.reset_counter, "withheld_stale": body is None, "age_ms": age_s * 1e3, **sent,
                 "received_ns": t.received_ns, "queue_ms": (t.dequeued_ns - t.received_ns) / 1e6,
                 "decode_ms": (t.decoded_ns - t.dequeued_ns) / 1e6, "compute_ms": (t.estimated_ns - t.decoded_ns) / 1e6,
                 "send_ms": (t.sent_ns - t.estimated_ns) / 1e6, "sent_ns": t.sent_ns,
@@ -284,7 +333,25 @@ class OnboardProcess:
         while not self._stop.wait(period):
             if priority is not None and refused is None:
                 refused = promote_zenoh_threads(priority)  # Zenoh adds threads as it goes, some from normal ones
+            self._watch_estimator()
+            self._update_degraded()
             self._outbox.put(("status", self.status()))
+
+    def _watch_estimator(self) -> None:
+        """Restart the estimator thread if it died (counted); past ``runtime.max_restarts`` set :attr:`failed`."""
+        thread = self._threads["estimator"]
+        if thread.is_alive() or self._stop.is_set() or self.failed.is_set():
+            return
+        if self.counts["estimator_restarts"] >= self.cfg.runtime.max_restarts:
+            log.error("onboard: the estimator thread died again after %d restarts: giving up (exit for the "
+                      "supervisor to restart the process)", self.counts["estimator_restarts"])
+            self.failed.set()
+            return
+        self.counts["estimator_restarts"] += 1
+        log.error("onboard: the estimator thread died; restarting it (%d of at most %d)",
+                  self.counts["estimator_restarts"], self.cfg.runtime.max_restarts)
+        self._threads["estimator"] = threading.Thread(target=self._estimate_loop, name="onboard-estimator", daemon=True)
+        self._threads["estimator"].start()
 
     def _write_status(self, status: dict) -> None:
         self._status_pub.put(encode_status(status))
@@ -298,14 +365,43 @@ class OnboardProcess:
         if waiting:
             tracking = "waiting for frames" if self._last_receive == 0 else (
                 f"no frame for {time.monotonic() - self._last_receive:.1f} s (last state: {self.tracking})")
+        alive = self._threads.get("estimator") is not None and self._threads["estimator"].is_alive()
+        if self.failed.is_set():
+            health = f"failed: the estimator thread died {self.counts['estimator_restarts'] + 1} times"
+        elif not alive and self._threads and not self._stop.is_set():
+            health = "failed: the estimator thread is not running (restarting)"
+        else:
+            health = "ok"
+        ages = list(self._age)
         return {
             "tracking": tracking,
+            "health": health,
+            "degraded": list(self._degraded_now),
             "frames": {**self.counts, "dropped_queue": self.queue.dropped, "queued": len(self.queue)},
             "skip_reasons": dict(self.last_reason),
             "reset_counter": self.reset_counter,
             "latency_receive_to_mavlink": _percentiles(list(self._latency)),
             "latency_estimator": _percentiles(list(self._compute)),
+            "pose_age": {**_percentiles(ages), "max_ms": round(self._age_max_s * 1e3, 2),
+                         "from": self._stamp_clock or "unknown"},
             "zenoh_threads": zenoh_thread_policies(),
             "mavlink": {"connection": self.cfg.mavlink.connection, "sent": self.mavlink.sent,
                         "errors": self.mavlink.errors, "last_error": self.mavlink.last_error},
         }
+
+    def _update_degraded(self) -> None:
+        """Why the system runs degraded now (empty: it does not): the estimator's reasons (e.g. keyframe work cut
+        back) and the frame path's (frames dropped or poses withheld since the last update); logged when the state
+        changes (the status and the flight log carry it)."""
+        reasons = list(getattr(self.estimator, "degraded", lambda: [])())
+        now = (self.queue.dropped, self.counts["withheld_stale"], self.counts["processed"])
+        dropped, withheld, processed = (a - b for a, b in zip(now, self._degraded_counts))
+        self._degraded_counts = now
+        if dropped:
+            reasons.append(f"behind: {dropped} frames dropped, {processed} processed since the last status")
+        if withheld:
+            reasons.append(f"late: {withheld} poses withheld as older than {self.cfg.mavlink.max_age_ms:g} ms")
+        kinds = [r.split(":")[0] for r in reasons]
+        if kinds != [r.split(":")[0] for r in self._degraded_now]:
+            log.warning("onboard: %s", "running degraded: " + "; ".join(reasons) if reasons else "no longer degraded")
+        self._degraded_now = reasons
