@@ -141,6 +141,18 @@ class OdometryConfig(_Section):
                                     "the frame path adds corners with a sparse stereo depth")
     tracker_new_corners: int = Field(default=150, ge=1, description="corners added at most each time")
     corner_spacing_px: int = Field(default=12, ge=1, description="least distance of a new corner from tracked points")
+    max_untracked_s: float = Field(default=0.25, ge=0, description="with async_keyframes: frames that cannot be "
+                                   "posed re-anchor the tracker at the constant-velocity guess and get no pose (not "
+                                   "sent) for up to this long after the last pose; then tracking is lost (the pose "
+                                   "goes out with quality -1, reset_counter counts it)")
+    orb_tracking: bool = Field(default=True, description="with async_keyframes: where KLT keeps fewer than "
+                               "tracker_min_points with a weak pose, track ORB keypoints frame to frame instead "
+                               "(onboard/frontend/orb_matching.py) until a keyframe tracks well with KLT again")
+    orb_features: int = Field(default=2500, ge=10, description="ORB keypoints detected per frame in that mode")
+    orb_points: int = Field(default=1000, ge=10, description="points carried to the next frame in that mode (the "
+                            "matched ones, then the strongest new keypoints with a stereo depth)")
+    orb_radius_px: float = Field(default=40.0, gt=0, description="how far from its predicted position a point is "
+                                 "matched in that mode")
     async_keyframes: bool = Field(default=True, description="build keyframes (ALIKED, depth, LightGlue) in a "
                                   "background thread while frames keep tracking the previous one: the frame path never "
                                   "waits (false: in the frame's call, for offline runs)")

@@ -15,14 +15,17 @@ def test_main_job_runs_end_to_end_and_reports(tmp_path, capsys):
     out = tmp_path / "main"
     assert main(["main", "--config", str(REPO / "configs" / "sim_indoor.yaml"), "--out", str(out), *SMALL]) == 0
     printed = capsys.readouterr().out
-    for step in ("[1/5]", "[2/5]", "[3/5]", "[4/5]", "[5/5]", "ATE RMSE", "latency frame published"):
+    for step in ("[1/5]", "[2/5]", "[3/5]", "[4/5]", "[5/5]", "ATE RMSE", "latency frame published",
+                 "longest gap between poses", "pose age when sent"):
         assert step in printed
     summary = json.loads((out / "summary.json").read_text())
     assert summary["frames_published"] == 40
-    assert summary["odometry_received"] + summary["frames_dropped"] == 40
+    assert summary["odometry_received"] + summary["frames_dropped"] + summary["withheld_stale"] == 40
     assert summary["odometry_received"] >= 30
     assert summary["ate_rmse_m"] < 0.05
     assert summary["latency_ms"]["p50"] > 0
+    assert 0 < summary["pose_age_ms"]["p50"] <= summary["pose_age_ms"]["max"] <= 300  # older ones are withheld
+    assert summary["longest_gap_ms"] >= 1000 / 20 * 0.5 and summary["tracker_ms_p50"] > 0
     # SIGTERM closed the onboard flight log properly
     assert (out / "onboard.mcap").is_file() and not (out / "onboard.mcap.partial").exists()
     assert (out / "report" / "report.md").is_file()

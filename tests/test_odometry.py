@@ -67,8 +67,28 @@ def test_poses_follow_ground_truth_with_keyframes_along_the_way(indoor_frames, k
     assert all(r.reset_counter == 0 and 0 < r.quality <= 1 for r in results)
 
 
-def test_a_blank_frame_is_a_loss_that_reinitialises_and_counts(indoor_frames):
+def test_a_blank_frame_gets_no_pose_and_a_longer_blank_is_a_loss_that_counts(indoor_frames):
     cfg, frames = indoor_frames
+    odo = _after(cfg, frames, 10)
+    blank = odo.process(_blank(frames[10]))
+    # one frame that cannot be posed: no pose to send, the tracker re-anchors at the guess, no reset
+    assert blank.method == "untracked" and not blank.posed and blank.reset_counter == 0
+    assert _relative_error(frames[10].T_world_cam, blank.T_world_cam)[0] < 0.05
+    after = [odo.process(f) for f in frames[11:20]]
+    assert after[-1].method == "klt" and after[-1].quality > 0 and all(r.posed for r in after[2:])
+    assert odo.reset_counter == 0
+    # blank for longer than max_untracked_s (0.25 s, 5 frames at 20 Hz): tracking is lost, counted
+    results = [odo.process(_blank(f)) for f in frames[20:27]]
+    assert [r.method for r in results][:5] == ["untracked"] * 5 and results[5].method == "lost"
+    assert results[5].quality == -1 and results[5].reset_counter == 1
+    after = [odo.process(f) for f in frames[27:40]]
+    assert after[-1].method == "klt" and after[-1].quality > 0 and after[-1].reset_counter == odo.reset_counter <= 3
+    odo.close()
+
+
+def test_inline_a_blank_frame_is_a_loss_that_reinitialises_and_counts(indoor_frames):
+    _, frames = indoor_frames
+    cfg = _indoor(40, "odometry.async_keyframes=false")
     odo = _after(cfg, frames, 10)
     lost = odo.process(_blank(frames[10]))
     assert lost.method == "lost" and lost.quality == -1 and lost.reset_counter == 1

@@ -287,16 +287,27 @@ def test_a_pose_older_than_the_limit_is_withheld_and_counted(tmp_path, flight):
     assert any(r.startswith("late:") for s in statuses for r in s["degraded"])
 
 
-def test_a_forced_reinitialisation_increments_the_reset_counter(tmp_path, flight):
+def test_an_unposable_frame_is_not_sent_and_a_longer_loss_increments_the_reset_counter(tmp_path, flight):
     f = flight
-    blank = FrameMessage(f[8].stamp_ns, np.zeros_like(f[8].left), np.zeros_like(f[8].right))
-    payloads = [_frame_bytes(x) for x in f[:8]] + [encode_frame(blank)] + [_frame_bytes(x) for x in f[9:20]]
+
+    def blank(x):
+        return encode_frame(FrameMessage(x.stamp_ns, np.zeros_like(x.left), np.zeros_like(x.right)))
+
+    # one black frame (8); then frames 13-18 black: 0.3 s without a pose, longer than odometry.max_untracked_s
+    payloads = [_frame_bytes(x) for x in f[:8]] + [blank(f[8])] + [_frame_bytes(x) for x in f[9:13]] \
+        + [blank(x) for x in f[13:19]] + [_frame_bytes(x) for x in f[19:24]]
     _, final, listener, _, _ = _run(tmp_path, payloads, ZENOH_PORT + 3, MAVLINK_PORT + 3)
     odo = listener.of_type("ODOMETRY")
+    sent = [m["time_usec"] for m in odo]
+    # no pose for a frame that could not be posed (nor for the next, re-anchored on the black one: nothing to track)
+    assert f[8].stamp_ns // 1000 not in sent and f[10].stamp_ns // 1000 in sent
+    assert final["frames"]["untracked"] >= 6 and final["frames"]["processed"] == 24
+    lost = [m for m in odo if m["quality"] == -1]
+    assert len(lost) == 1 and lost[0]["time_usec"] == f[18].stamp_ns // 1000 and lost[0]["reset_counter"] == 1
+    assert np.isnan(lost[0]["pose_covariance"][0])
     resets = [m["reset_counter"] for m in odo]
-    assert resets[:8] == [0] * 8 and resets[8] == 1
-    assert odo[8]["quality"] == -1 and np.isnan(odo[8]["pose_covariance"][0])
-    assert resets == sorted(resets) and odo[-1]["quality"] > 0
+    assert resets == sorted(resets) and resets[:sent.index(lost[0]["time_usec"])] == [0] * sent.index(lost[0]["time_usec"])
+    assert odo[-1]["quality"] > 0
     assert final["reset_counter"] == resets[-1]
 
 

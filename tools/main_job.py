@@ -63,8 +63,9 @@ def render_or_reuse(cfg: Config, log: Path, progress: Callable) -> str:
 class OnboardSubprocess:
     """``lsg onboard`` as a child process, its output relayed with a prefix."""
 
-    def __init__(self, config: str, overrides: list[str], log: Path, mavlink: str) -> None:
-        cmd = [sys.executable, "-m", "tools.cli", "onboard", "--config", config, "--listen", ZENOH_ENDPOINT,
+    def __init__(self, config: str, overrides: list[str], log: Path, mavlink: str,
+                 endpoint: str = ZENOH_ENDPOINT) -> None:
+        cmd = [sys.executable, "-m", "tools.cli", "onboard", "--config", config, "--listen", endpoint,
                "--mavlink", mavlink, "--log", str(log), "--print-every", "5", *overrides]
         self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1,
                                      env={**os.environ, "PYTHONUNBUFFERED": "1"})
@@ -130,25 +131,31 @@ def ground_truth_frd(log: Path, T_body_cam: np.ndarray) -> tuple[np.ndarray, np.
     return stamps, np.stack(body)
 
 
-def run_main_job(cfg: Config, config_path: str, overrides: list[str], out: Path, progress_factory) -> dict:
-    """Run the five steps; returns the summary that is printed and written to ``out/summary.json``."""
+def pose_gaps_s(odometry: list[dict]) -> np.ndarray:
+    """Wall-clock gaps (s) between consecutive ODOMETRY messages as the autopilot received them."""
+    received = np.sort(np.array([m["received_ns"] for m in odometry], dtype=np.int64))
+    return np.diff(received) / 1e9
+
+
+def fly_flight(cfg: Config, config_path: str, overrides: list[str], log: Path, out: Path, progress_factory,
+               mavlink_port: int = MAVLINK_PORT, zenoh_endpoint: str = ZENOH_ENDPOINT) -> dict:
+    """Steps 2-5 on a rendered flight log: the onboard process (its own OS process) fed in real time over Zenoh,
+    ODOMETRY received over UDP and evaluated. Returns the summary (also written to ``out/summary.json``)."""
     from offboard.evaluation.report import evaluate_trajectory, write_report
+    from onboard.runtime.flight_log import read_flight_log
 
     out.mkdir(parents=True, exist_ok=True)
-    log = out / "flight.mcap"
     t0 = time.perf_counter()
-    print(f"[1/5] simulated flight ({config_path}, {cfg.sim.trajectory.num_frames} frames) -> {log}", flush=True)
-    print(f"      {render_or_reuse(cfg, log, progress_factory('simulate'))}", flush=True)
-
-    print(f"[2/5] starting the MAVLink receiver (udpin:127.0.0.1:{MAVLINK_PORT}) and the onboard process", flush=True)
+    print(f"[2/5] starting the MAVLink receiver (udpin:127.0.0.1:{mavlink_port}) and the onboard process", flush=True)
     # the autopilot stand-in receives at the transport's priority (a real autopilot has its own processor)
-    listener = MavlinkListener(f"udpin:127.0.0.1:{MAVLINK_PORT}", cfg.zenoh.realtime_priority).start()
-    onboard = OnboardSubprocess(config_path, overrides, out / "onboard.mcap", f"udpout:127.0.0.1:{MAVLINK_PORT}")
+    listener = MavlinkListener(f"udpin:127.0.0.1:{mavlink_port}", cfg.zenoh.realtime_priority).start()
+    onboard = OnboardSubprocess(config_path, overrides, out / "onboard.mcap", f"udpout:127.0.0.1:{mavlink_port}",
+                                zenoh_endpoint)
     try:
         onboard.wait_ready(120)
         print(f"[3/5] replaying the flight over Zenoh in real time ({cfg.rig.rate_hz:g} Hz) into the onboard process",
               flush=True)
-        zcfg = ZenohConfig(prefix=cfg.zenoh.prefix, connect=[ZENOH_ENDPOINT],
+        zcfg = ZenohConfig(prefix=cfg.zenoh.prefix, connect=[zenoh_endpoint],
                            realtime_priority=cfg.zenoh.realtime_priority)
         session = open_session(zcfg)
         status: dict = {}
@@ -186,22 +193,47 @@ def run_main_job(cfg: Config, config_path: str, overrides: list[str], out: Path,
     published = {stamp // 1000: wall for stamp, wall in sent["published"]}  # ODOMETRY carries microseconds
     latency_ms = np.array([(m["received_ns"] - published[m["time_usec"]]) / 1e6 for m in odometry
                            if m["time_usec"] in published])
+    records = read_flight_log(out / "onboard.mcap")["/slam/odometry"]
+    age_ms = np.array([r["age_ms"] for r in records if not r["withheld_stale"]])
+    gaps = pose_gaps_s(odometry)
     frames = final.get("frames", {})
+    duration_s = (sent["published"][-1][1] - sent["published"][0][1]) / 1e9 if len(sent["published"]) > 1 else 0.0
     summary = {
         "frames_published": sent["sent"],
         "odometry_received": len(odometry),
         "frames_dropped": frames.get("dropped_queue"),
         "frames_skipped": {k: frames.get(k) for k in OnboardProcess.SKIP_KINDS},
+        "withheld_stale": frames.get("withheld_stale"),
         "resets": int(max(m["reset_counter"] for m in odometry)),
         "ate_rmse_m": report["ate_m"]["rmse"],
         "kitti_translation_pct": report["kitti"]["translation_pct"],
         "path_length_m": report["kitti"]["path_length_m"],
         "latency_ms": {"p50": float(np.percentile(latency_ms, 50)), "p99": float(np.percentile(latency_ms, 99))},
+        "longest_gap_ms": float(gaps.max() * 1e3) if len(gaps) else None,
+        "gaps_over_300ms": int((gaps > 0.3).sum()),
+        "pose_age_ms": {"p50": float(np.percentile(age_ms, 50)), "p99": float(np.percentile(age_ms, 99)),
+                        "max": float(age_ms.max())},
+        "tracker_ms_p50": float(np.percentile([r["compute_ms"] for r in records if not r["keyframe"]] or [0], 50)),
+        "keyframes_per_s": sum(r["keyframe"] for r in records) / duration_s if duration_s else None,
+        "degraded_statuses": sum(bool(s.get("degraded")) for s in read_flight_log(out / "onboard.mcap")["/slam/status"]),
         "wall_s": time.perf_counter() - t0,
         "report": str(paths["markdown"]),
         "plot": str(paths["plot"]),
         "flight_log": str(out / "onboard.mcap"),
     }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+def run_main_job(cfg: Config, config_path: str, overrides: list[str], out: Path, progress_factory) -> dict:
+    """Render (or reuse) the flight, then :func:`fly_flight`; returns the summary that is printed."""
+    out.mkdir(parents=True, exist_ok=True)
+    log = out / "flight.mcap"
+    t0 = time.perf_counter()
+    print(f"[1/5] simulated flight ({config_path}, {cfg.sim.trajectory.num_frames} frames) -> {log}", flush=True)
+    print(f"      {render_or_reuse(cfg, log, progress_factory('simulate'))}", flush=True)
+    summary = fly_flight(cfg, config_path, overrides, log, out, progress_factory)
+    summary["wall_s"] = time.perf_counter() - t0
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
 
@@ -219,6 +251,9 @@ def format_main_summary(s: dict) -> str:
         f"| KITTI translational drift | {drift} |",
         f"| latency frame published -> ODOMETRY received | p50 {s['latency_ms']['p50']:.1f} ms, "
         f"p99 {s['latency_ms']['p99']:.1f} ms |",
+        f"| longest gap between poses / gaps over 300 ms | {s['longest_gap_ms']:.0f} ms / {s['gaps_over_300ms']} |",
+        f"| pose age when sent (image -> ODOMETRY out) | p50 {s['pose_age_ms']['p50']:.1f} ms, p99 "
+        f"{s['pose_age_ms']['p99']:.1f} ms, max {s['pose_age_ms']['max']:.1f} ms; {s['withheld_stale']} withheld |",
         f"| wall time | {s['wall_s']:.0f} s |",
         "",
         f"report: {s['report']}; plot: {s['plot']}; onboard flight log: {s['flight_log']}",

@@ -63,8 +63,9 @@ def run_odometry(frames: Iterable[StereoFrame], cfg: Config, out_dir: str | Path
         odometry.close()
     if not results:
         raise ValueError("the sequence yielded no frame")
-    stamps = np.array([r.stamp_ns for r in results], dtype=np.int64)
-    poses = np.stack([r.T_world_cam for r in results])
+    posed = [r for r in results if r.posed]  # frames the odometry could not pose have no pose in the trajectory
+    stamps = np.array([r.stamp_ns for r in posed], dtype=np.int64)
+    poses = np.stack([r.T_world_cam for r in posed])
     write_tum(out / "trajectory.tum", stamps, poses)
     write_kitti_poses(out / "trajectory_kitti.txt", poses)
     write_kitti_times(out / "times.txt", stamps)

@@ -20,11 +20,12 @@ class KltTracks:
 
 
 class KltTracker:
-    """Tracks points from a reference image to new images (a window x window search window, 3 pyramid levels)."""
+    """Tracks points from a reference image to new images (a window x window search window, 3 pyramid levels, at
+    most ``iterations`` Gauss-Newton steps per level)."""
 
-    def __init__(self, window: int = 21, levels: int = 3, fb_max_px: float = 1.0):
+    def __init__(self, window: int = 21, levels: int = 3, fb_max_px: float = 1.0, iterations: int = 30):
         self.params = dict(winSize=(window, window), maxLevel=levels,
-                           criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
+                           criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, iterations, 0.01))
         self.fb_max_px = fb_max_px
 
     def track(self, ref_image: np.ndarray, uv_ref: np.ndarray, image: np.ndarray,

@@ -17,11 +17,18 @@ Two ways to make keyframes:
   network. The frame's KLT pose goes out at once and the keyframe (ALIKED, dense depth, LightGlue +
   PnP against the previous keyframe when that is strong and agrees) is built in a background thread
   at lower priority; frames keep tracking the old keyframe until it is ready. When the tracked
-  points thin out (under ``tracker_min_points``) the frame path adds Shi-Tomasi corners with a
-  sparse stereo depth (``sparse_stereo.py``, about a millisecond) to the keyframe's points. When
-  KLT from the previous frame gives no pose, KLT straight from the keyframe's image is tried; when
-  that fails too, tracking is lost: a corner keyframe at the constant-velocity guess, counted in
-  ``reset_counter``, and a learned keyframe of the same frame built in the background.
+  points thin out (under ``tracker_min_points``) Shi-Tomasi corners with a sparse stereo depth
+  (``sparse_stereo.py``, about a millisecond) are added to the keyframe's points; when even then
+  KLT keeps fewer than that with a weak pose (the image shears too much for its window, as on a
+  road at 10 Hz), the tracker switches to ORB keypoints matched frame to frame near their predicted
+  positions (``orb_matching.py``, ~15 ms a frame with their sparse stereo depth), their 3D points
+  in the keyframe's frame, and goes back to KLT when a keyframe it adopts tracks well. When
+  KLT (or ORB) from the previous frame gives no pose, KLT straight from the keyframe's image is
+  tried; when that fails too, the tracker re-anchors: a keyframe of this frame's corners and ORB
+  points at the constant-velocity guess, its learned keyframe built in the background. The frame
+  gets no pose ('untracked': a guess is no measurement, so it is not sent) and, as the estimate
+  does not jump, this is no reset; only after ``max_untracked_s`` without a pose is tracking lost:
+  the re-anchored pose goes out with quality -1 and ``reset_counter`` counts it.
   :class:`KeyframeBudget` cuts the keyframes' cost when the frame path falls behind (frames missing
   between the ones it gets); ``degraded()`` says so.
 - inline (``async_keyframes: false``, the offline benchmark: figures free of thread timing): the
@@ -59,11 +66,13 @@ from ..io.errors import log
 from ..io.frames import StereoFrame
 from .features import REPO_MODELS, AlikedExtractor, Features, LightGlueMatcher
 from .klt import KltTracker
+from .orb_matching import OrbMatcher
 from .prior_pose import PriorPose, register_depth, solve_pnp
-from .sparse_stereo import sparse_stereo_depth
+from .sparse_stereo import STEREO_KLT, sparse_stereo_depth
 
 
-MAX_EXTRAPOLATION_S = 1.0  # a longer gap between frames is bridged by one second of constant velocity
+MAX_EXTRAPOLATION_S = 1.0
+ORB_WIDER_SEARCH = 3.0  # the ORB mode's second search, when the first found too few inliers: this times the radius  # a longer gap between frames is bridged by one second of constant velocity
 
 
 @dataclass(frozen=True)
@@ -71,7 +80,9 @@ class OdometryResult:
     """The estimate of one frame.
 
     T_world_cam (4, 4); quality in [0, 1], or -1 on the frame where tracking was lost (the pose
-    is then the constant-velocity guess); method: 'init', 'klt', 'keyframe', 'gicp' or 'lost';
+    is then the constant-velocity guess); method: 'init', 'klt', 'keyframe', 'gicp', 'lost' or
+    'untracked' (``async_keyframes``: no pose could be measured for this frame, tracking re-anchored
+    at the guess; T_world_cam is that guess, quality 0, and ``posed`` is False: not a pose to send);
     inliers: PnP inliers (GICP inlier points for 'gicp'); latency_s: compute time of this frame.
     """
 
@@ -85,6 +96,11 @@ class OdometryResult:
     tracked: int
     reset_counter: int
     latency_s: float
+
+    @property
+    def posed(self) -> bool:
+        """Whether T_world_cam was measured (or re-initialised at), i.e. is a pose to send."""
+        return self.method != "untracked"
 
 
 @dataclass
@@ -104,6 +120,16 @@ class _Track:
     image: np.ndarray
     ids: np.ndarray
     uv: np.ndarray
+
+
+@dataclass
+class _OrbPoints:
+    """The ORB mode's points, as seen in the previous frame: (N, 3) in the keyframe camera frame, their pixels (N, 2)
+    and upright ORB descriptors (N, 32) there."""
+
+    points: np.ndarray
+    uv: np.ndarray
+    desc: np.ndarray
 
 
 @dataclass
@@ -224,6 +250,11 @@ class StereoOdometry:
             lambda: (extractor or AlikedExtractor(cfg.features, models),
                      matcher or LightGlueMatcher(cfg.features, models))).result()
         self.klt = KltTracker(window=cfg.odometry.klt_window_px)
+        self.stereo_klt = KltTracker(**STEREO_KLT)  # sparse stereo depth of new corners and ORB points
+        o = cfg.odometry
+        # the never-waiting tracker's mode for scenes where KLT keeps few points (inline keyframes make a keyframe)
+        self.orb = OrbMatcher(o.orb_features, o.orb_radius_px) if o.async_keyframes and o.orb_tracking else None
+        self._orb_points: Optional[_OrbPoints] = None  # set while the tracker is in its ORB mode
         self.initial_pose = np.asarray(initial_pose, dtype=np.float64)
         self.reset_counter = 0
         self.stats = OdometryStats()
@@ -265,14 +296,20 @@ class StereoOdometry:
 
     def _track_never_waiting(self, frame: StereoFrame, gray: np.ndarray, guess: np.ndarray,
                              klt: Optional[PriorPose], tracked: int, start: float) -> OdometryResult:
-        """``async_keyframes``: the frame's pose from KLT alone (no network, no dense depth, no wait); a keyframe due
-        is started in the background, thinning tracks get corners."""
+        """``async_keyframes``: the frame's pose from KLT, or ORB in scenes where KLT keeps few points (no network, no
+        dense depth, no wait); a keyframe due is started in the background, thinning tracks get corners."""
         kf = self._keyframe
+        T_kf_guess = inverse(kf.T_world_cam) @ guess
+        orb_mode = self._orb_points is not None
+        if orb_mode and not self._strong(klt, tracked):
+            klt, tracked = self._timed("orb", self._track_orb, frame, gray, T_kf_guess)
+        elif orb_mode:
+            self._orb_points = None  # a keyframe just adopted tracks well with KLT: back to it
         if klt is None or not self._acceptable(klt):
             # the frame-to-frame chain lost its points: straight from the keyframe image, searched from the guess
-            klt, tracked = self._track_frame(gray, inverse(kf.T_world_cam) @ guess, from_keyframe=True)
+            klt, tracked = self._track_frame(gray, T_kf_guess, from_keyframe=True)
             if klt is None or not self._acceptable(klt):
-                return self._reinitialise_from_corners(frame, gray, guess, start)
+                return self._reanchor(frame, gray, guess, start, lost=self._gap_s > self.cfg.odometry.max_untracked_s)
         T_world_cam = kf.T_world_cam @ klt.T_kf_cur
         reason = "weak klt" if klt.inliers < self.cfg.prior_pose.min_inliers else \
             self._keyframe_reason(klt.T_kf_cur, self._keyframe_points_tracked(), self.budget.spacing())
@@ -280,9 +317,71 @@ class StereoOdometry:
         if started:
             self._count_reason(reason)
             self._start_background_keyframe(frame, gray, kf, T_world_cam, reason)
-        if tracked < self.cfg.odometry.tracker_min_points:
+        if self._orb_points is None and tracked < self.cfg.odometry.tracker_min_points:
             self._timed("corners", self._add_corners, frame, gray, klt.T_kf_cur)
+            if self.orb is not None and not self._strong(klt, len(self._track.ids)):
+                self._timed("orb", self._start_orb_mode, frame, gray, klt.T_kf_cur)
         return self._result(frame, T_world_cam, klt.quality, "klt", started, klt.inliers, start, tracked)
+
+    def _strong(self, prior: Optional[PriorPose], tracked: int) -> bool:
+        """A KLT result the tracker can go on with alone: enough points and PnP inliers, an acceptable pose."""
+        return prior is not None and tracked >= self.cfg.odometry.tracker_min_points and \
+            prior.inliers >= self.cfg.prior_pose.min_inliers and self._acceptable(prior)
+
+    def _orb_points_of(self, frame: StereoFrame, gray: np.ndarray, T_kf_cur: np.ndarray, uv: np.ndarray,
+                       desc: np.ndarray) -> _OrbPoints:
+        """ORB keypoints (uv, desc) of this frame with a sparse stereo depth, as points in the keyframe frame."""
+        depth = sparse_stereo_depth(gray, to_gray(frame.right), uv, self._calibration,
+                                    self.cfg.odometry.max_point_depth_m, self._median_disparity(T_kf_cur), self.stereo_klt)
+        keep = depth > 0
+        p_cur = self.intrinsics.unproject(uv[keep].astype(np.float64), depth[keep])
+        return _OrbPoints(p_cur @ T_kf_cur[:3, :3].T + T_kf_cur[:3, 3], uv[keep], desc[keep])
+
+    def _start_orb_mode(self, frame: StereoFrame, gray: np.ndarray, T_kf_cur: np.ndarray) -> None:
+        uv, desc = self.orb.detect(gray)
+        n = self.cfg.odometry.orb_points
+        self._orb_points = self._orb_points_of(frame, gray, T_kf_cur, uv[:n], desc[:n])
+
+    def _track_orb(self, frame: StereoFrame, gray: np.ndarray, T_kf_guess: np.ndarray) -> tuple[Optional[PriorPose], int]:
+        """ORB mode: the previous frame's ORB points matched into this frame near their projection under the guess,
+        PnP against their keyframe-frame 3D points; the inliers and this frame's other keypoints (with a sparse
+        stereo depth) are the points for the next frame."""
+        prev = self._orb_points
+        uv, desc = self.orb.detect(gray)
+        T_guess_kf = inverse(T_kf_guess)
+        p = prev.points @ T_guess_kf[:3, :3].T + T_guess_kf[:3, 3]
+        predicted = np.full((len(p), 2), np.nan, np.float32)
+        in_front = p[:, 2] > 0.1
+        predicted[in_front] = self.intrinsics.project(p[in_front])
+        rows_prev, rows_cur = self.orb.match(prev.desc, predicted, uv, desc)
+        prior = solve_pnp(prev.points[rows_prev], uv[rows_cur], self.intrinsics, self.cfg.prior_pose)
+        if prior is None or prior.inliers < self.cfg.prior_pose.min_inliers:  # a bad guess (a jump): search wider
+            wide = self.orb.match(prev.desc, predicted, uv, desc, widen=ORB_WIDER_SEARCH)
+            wide_prior = solve_pnp(prev.points[wide[0]], uv[wide[1]], self.intrinsics, self.cfg.prior_pose)
+            if wide_prior is not None and (prior is None or wide_prior.inliers > prior.inliers):
+                (rows_prev, rows_cur), prior = wide, wide_prior
+        if prior is None:  # the points stay for the next frame
+            return None, 0
+        T_cur_kf = inverse(prior.T_kf_cur)
+        q = prev.points[rows_prev] @ T_cur_kf[:3, :3].T + T_cur_kf[:3, 3]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            err = np.linalg.norm(self.intrinsics.project(q) - uv[rows_cur], axis=1)
+        inl = (q[:, 2] > 0) & (err < 2 * self.cfg.prior_pose.reprojection_px)
+        rows_prev, rows_cur = rows_prev[inl], rows_cur[inl]
+        room = max(0, self.cfg.odometry.orb_points - len(rows_cur))  # the strongest unmatched keypoints fill it
+        fresh = np.setdiff1d(np.arange(len(uv)), rows_cur)[:room]
+        new = self._orb_points_of(frame, gray, prior.T_kf_cur, uv[fresh], desc[fresh])
+        self._orb_points = _OrbPoints(np.vstack([prev.points[rows_prev], new.points]),
+                                      np.vstack([uv[rows_cur], new.uv]), np.vstack([desc[rows_cur], new.desc]))
+        return prior, int(len(rows_prev))
+
+    def _median_disparity(self, T_kf_cur: np.ndarray, depth_hint_m: Optional[float] = None) -> float:
+        """Where a sparse stereo search starts: the disparity of the tracked points' median depth in this frame."""
+        T_cur_kf = inverse(T_kf_cur)
+        points = self._orb_points.points if self._orb_points is not None else self._keyframe.points[self._track.ids]
+        z = (points @ T_cur_kf[:3, :3].T + T_cur_kf[:3, 3])[:, 2]
+        z = np.median(z[z > 0]) if (z > 0).any() else depth_hint_m
+        return self.intrinsics.fx * self._calibration.baseline_m / float(z) if z else 0.0
 
     def _track_inline(self, frame: StereoFrame, gray: np.ndarray, guess: np.ndarray, klt: Optional[PriorPose],
                       tracked: int, start: float) -> OdometryResult:
@@ -344,9 +443,10 @@ class StereoOdometry:
                                                  self.budget.aliked_scale(), self.budget.lightglue(reason))
 
     def _background_keyframe(self, frame: StereoFrame, gray: np.ndarray, kf: _Keyframe, T_world_klt: np.ndarray,
-                             reason: str, scale: float, lightglue: bool) -> _Keyframe:
+                             reason: str, scale: float, lightglue: bool) -> tuple[_Keyframe, np.ndarray]:
         """Worker thread: the keyframe of ``frame`` (ALIKED at ``scale``), posed by LightGlue + PnP against ``kf`` when
-        ``lightglue`` and that is strong and agrees with the KLT pose, else at the KLT pose."""
+        ``lightglue`` and that is strong and agrees with the tracker's pose ``T_world_klt``, else at that pose.
+        Returns the keyframe and ``T_world_klt``."""
         features = self._timed("aliked", self.extractor.extract, frame.left, scale=scale)
         depth = self._depth(frame)
         T = T_world_klt
@@ -357,7 +457,7 @@ class StereoOdometry:
                 T_lg = kf.T_world_cam @ lg.T_kf_cur
                 if np.linalg.norm(T_lg[:3, 3] - T_world_klt[:3, 3]) < self.cfg.odometry.max_step_m:
                     T = T_lg
-        return self._new_keyframe(gray, T, features, depth)
+        return self._new_keyframe(gray, T, features, depth), T_world_klt
 
     def _adopt_background_keyframe(self, wait: bool) -> bool:
         """Make the keyframe built in the background the current one (once it is ready, or waiting for it)."""
@@ -366,12 +466,18 @@ class StereoOdometry:
             return False
         self._background = None
         try:
-            keyframe = job.result()
+            keyframe, T_world_tracked = job.result()
         except Exception as e:  # a failed background keyframe is dropped: tracking goes on with the old one
             log.warning("odometry: building a keyframe failed: %s", e)
             return False
         if self._background_generation != self._generation:  # started before a loss: its pose chain is gone
             return False
+        if self._orb_points is not None:
+            # ORB mode goes on from the new keyframe (unless KLT tracks it well): its points keep where they were seen
+            # from the keyframe's frame as the tracker posed it, and so move with the keyframe's LightGlue pose
+            T_new_old = inverse(T_world_tracked) @ self._keyframe.T_world_cam
+            o = self._orb_points
+            self._orb_points = _OrbPoints(o.points @ T_new_old[:3, :3].T + T_new_old[:3, 3], o.uv, o.desc)
         self._keyframe = keyframe
         self._track = _Track(keyframe.image, np.arange(len(keyframe.points)), keyframe.uv.astype(np.float32))
         self.stats.keyframes += 1
@@ -445,12 +551,9 @@ class StereoOdometry:
         if corners is None:
             return
         uv = corners.reshape(-1, 2).astype(np.float32)
-        T_cur_kf = inverse(T_kf_cur)
-        z = (kf.points[track.ids] @ T_cur_kf[:3, :3].T + T_cur_kf[:3, 3])[:, 2]
-        z = np.median(z[z > 0]) if (z > 0).any() else depth_hint_m
-        guess = self.intrinsics.fx * self._calibration.baseline_m / float(z) if z else 0.0
         depth = sparse_stereo_depth(gray, to_gray(frame.right), uv, self._calibration,
-                                    self.cfg.odometry.max_point_depth_m, guess, self.klt)
+                                    self.cfg.odometry.max_point_depth_m,
+                                    self._median_disparity(T_kf_cur, depth_hint_m), self.stereo_klt)
         keep = depth > 0
         if not keep.any():
             return
@@ -500,29 +603,38 @@ class StereoOdometry:
         self._make_keyframe(frame, gray, guess, features=features, depth=depth)
         return self._result(frame, guess, -1.0, "lost", True, 0, start)
 
-    def _reinitialise_from_corners(self, frame: StereoFrame, gray: np.ndarray, guess: np.ndarray,
-                                   start: float) -> OdometryResult:
-        """Tracking lost without waiting: a keyframe of corners with sparse stereo depth at the constant-velocity guess
-        (counted in ``reset_counter``), and this frame's learned keyframe started in the background."""
-        self.reset_counter += 1
-        self._generation += 1  # a keyframe still being built belongs to the lost chain
+    def _reanchor(self, frame: StereoFrame, gray: np.ndarray, guess: np.ndarray, start: float,
+                  lost: bool) -> OdometryResult:
+        """No pose could be measured: a keyframe of this frame's corners (and ORB points) with sparse stereo depth at
+        the constant-velocity guess, and its learned keyframe started in the background. The frame itself gets no
+        pose ('untracked': the guess is not a measurement) and the estimate does not jump, so this is no reset;
+        ``lost`` (no pose for longer than ``max_untracked_s``) makes it one: counted in ``reset_counter``, the pose
+        sent with quality -1."""
+        self.reset_counter += lost
+        self._generation += 1  # a keyframe still being built belongs to the chain given up
         previous = self._keyframe
         depth_hint = float(np.median(previous.points[:, 2])) if len(previous.points) else None
         self._keyframe = _Keyframe(gray, guess, None, previous.features.select(np.zeros(0, int)), np.zeros((0, 3)),
                                    np.zeros((0, 2)))
         self._track = _Track(gray, np.zeros(0, int), np.zeros((0, 2), np.float32))
+        self._orb_points = None
         self._timed("corners", self._add_corners, frame, gray, np.eye(4), depth_hint)
+        if self.orb is not None:
+            self._timed("orb", self._start_orb_mode, frame, gray, np.eye(4))
         self._background = None
         self._start_background_keyframe(frame, gray, self._keyframe, guess, "lost")
-        return self._result(frame, guess, -1.0, "lost", True, 0, start)
+        if lost:
+            return self._result(frame, guess, -1.0, "lost", True, 0, start)
+        return self._result(frame, guess, 0.0, "untracked", True, 0, start)
 
     def _result(self, frame: StereoFrame, T_world_cam: np.ndarray, quality: float, method: str,
                 is_keyframe: bool, inliers: int, start: float, tracked: Optional[int] = None) -> OdometryResult:
-        if self._last is not None and method != "lost":
-            dt = (frame.stamp_ns - self._last_stamp_ns) / 1e9
-            if dt > 0:
-                self._velocity = se3_log(inverse(self._last) @ T_world_cam) / dt
-        self._last, self._last_stamp_ns = T_world_cam, frame.stamp_ns
+        if method != "untracked":  # an untracked frame leaves the motion model at the last pose
+            if self._last is not None and method != "lost":
+                dt = (frame.stamp_ns - self._last_stamp_ns) / 1e9
+                if dt > 0:
+                    self._velocity = se3_log(inverse(self._last) @ T_world_cam) / dt
+            self._last, self._last_stamp_ns = T_world_cam, frame.stamp_ns
         tracked = len(self._track.ids) if tracked is None else tracked
         latency = time.perf_counter() - start
         return OdometryResult(frame.index, frame.stamp_ns, T_world_cam.copy(), float(quality), method, is_keyframe,

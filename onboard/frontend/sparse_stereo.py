@@ -9,6 +9,8 @@ from __future__ import annotations
 import numpy as np
 
 from .klt import KltTracker
+
+STEREO_KLT = dict(window=11, levels=3, iterations=10)  # a rectified pair differs less than two frames: a cheaper search
 from ..geometry.camera import StereoCalibration
 
 
@@ -19,13 +21,13 @@ def sparse_stereo_depth(left: np.ndarray, right: np.ndarray, uv: np.ndarray, cal
     match was found, off the row, the disparity under ``min_disparity_px`` or the depth over ``max_depth_m``.
 
     guess_disparity_px: where the search starts (e.g. the median disparity of points already tracked); the pyramid
-    reaches a few tens of pixels around it.
+    reaches a few tens of pixels around it. tracker: the KLT to use (default: an 11 px window, 10 steps a level).
     """
     uv = np.asarray(uv, dtype=np.float32).reshape(-1, 2)
     depth = np.zeros(len(uv), np.float32)
     if len(uv) == 0:
         return depth
-    tracker = tracker or KltTracker()
+    tracker = tracker or KltTracker(**STEREO_KLT)
     start = uv - np.array([guess_disparity_px, 0.0], np.float32)
     tracks = tracker.track(left, uv, right, start)
     ok = tracks.ok.copy()

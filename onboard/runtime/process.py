@@ -12,7 +12,8 @@ Threads, so that receiving never waits for compute:
   in the status), runs the estimator and sends the pose at once: ODOMETRY over MAVLink (a datagram
   or a serial write; no thread hand-off between the estimate and the autopilot) and the pose on
   Zenoh, both at real-time priority. A pose older than ``mavlink.max_age_ms`` when it is ready is
-  not sent to the autopilot (counted in ``withheld_stale``). Whatever one frame raises is caught,
+  not sent to the autopilot (counted in ``withheld_stale``), nor is a frame the estimator could not
+  pose (``untracked``). Whatever one frame raises is caught,
   logged (the first of each kind, then every 100th) and counted, and the next frame is processed.
 - A watchdog (the status thread) restarts the estimator thread if it ever dies, and counts it;
   after ``runtime.max_restarts`` the status says ``failed`` and :attr:`OnboardProcess.failed` is
@@ -143,7 +144,7 @@ class OnboardProcess:
         self.keys = keys(cfg.zenoh.prefix)
         self.flight_log = FlightLog(log_path, {"config": str(cfg.source)}) if log_path else None
         self.counts = {"received": 0, "processed": 0, **{k: 0 for k in self.SKIP_KINDS}, "withheld_stale": 0,
-                       "estimator_restarts": 0}
+                       "untracked": 0, "estimator_restarts": 0}
         self.last_reason: dict[str, str] = {}
         self.tracking = "waiting for frames"
         self.reset_counter = 0
@@ -262,6 +263,9 @@ class OnboardProcess:
             result = self.estimator.process(frame)
             t.estimated_ns = time.time_ns()
             self.counts["processed"] += 1
+            if not getattr(result, "posed", True):  # the estimator could not pose this frame: nothing to send
+                self.counts["untracked"] += 1
+                return
             age_s = (t.estimated_ns - self._image_time_ns(frame.stamp_ns, item.received_ns)) / 1e9
             body = self._publish_pose(result, t, age_s)
         except Exception as e:  # a bug or a bad frame must not take the autopilot's pose stream down
