@@ -240,6 +240,10 @@ class RuntimeConfig(_Section):
     stale_after_s: float = Field(default=2.0, gt=0, description="no frame for this long: status says so")
     gil_switch_interval_ms: float = Field(default=0.5, gt=0, description="sys.setswitchinterval of the process "
                                           "(Python's default 5 ms delays the receiving thread)")
+    estimator_priority: Optional[int] = Field(
+        default=5, ge=1, le=99, description="SCHED_FIFO priority of the estimator thread (the frame-rate tracker; "
+        "below zenoh.realtime_priority so that frames and poses still move first): another program on the "
+        "companion computer cannot take its core; the keyframe work stays at normal priority, niced. null: normal")
     max_restarts: int = Field(default=3, ge=0, description="times a dead estimator thread is restarted before the "
                               "process reports failed and `lsg onboard` exits non-zero (for its supervisor to restart)")
 

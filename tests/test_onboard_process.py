@@ -87,6 +87,14 @@ class _ThreadRecordingProcess(OnboardProcess):
             return send(*args)
 
         self.mavlink.send_pose = noted
+        self.estimate_policies = []
+        estimate = self.estimator.process
+
+        def estimated(frame):
+            self.estimate_policies.append((os.sched_getscheduler(0), os.sched_getparam(0).sched_priority))
+            return estimate(frame)
+
+        self.estimator.process = estimated
 
     def _on_frame(self, sample):
         self.receiving_threads.add(open("/proc/thread-self/comm").read().strip())
@@ -161,6 +169,9 @@ def test_frames_in_poses_out_match_the_estimator_and_the_log(tmp_path, flight):
     # ODOMETRY goes out at zenoh.realtime_priority (where this process may use it), the thread is normal otherwise
     rt = (os.SCHED_FIFO, cfg.zenoh.realtime_priority) if may_use_fifo() else (os.SCHED_OTHER, 0)
     assert process.send_policies == [rt] * 16
+    # the frame-rate estimator computes at runtime.estimator_priority: another program cannot take its core
+    est = (os.SCHED_FIFO, cfg.runtime.estimator_priority) if may_use_fifo() else (os.SCHED_OTHER, 0)
+    assert process.estimate_policies == [est] * 16 and cfg.runtime.estimator_priority < cfg.zenoh.realtime_priority
     if may_use_fifo():
         fifo = f"SCHED_FIFO {cfg.zenoh.realtime_priority}"
         assert final["zenoh_threads"] == {fifo: sum(final["zenoh_threads"].values())}
@@ -258,9 +269,11 @@ def test_a_dead_estimator_thread_is_restarted_and_after_too_many_deaths_the_proc
 
 def test_a_burst_faster_than_compute_is_taken_newest_first_and_the_rest_counted(tmp_path, flight):
     payloads = [_frame_bytes(x) for x in flight[:24]]
-    # a generous age limit: this test is about which frame is taken, the next one about stale poses
+    # a generous age limit: this test is about which frame is taken, the next one about stale poses; the estimator at
+    # normal priority: the publisher here shares this process at normal priority (a camera driver is its own
+    # real-time program), and a real-time estimator would hold the burst back
     _, final, listener, _, _ = _run(tmp_path, payloads, ZENOH_PORT + 2, MAVLINK_PORT + 2, 0.0, "runtime.queue_frames=8",
-                                    "mavlink.max_age_ms=60000")
+                                    "mavlink.max_age_ms=60000", "runtime.estimator_priority=null")
     counts = final["frames"]
     assert counts["received"] == 24
     assert counts["processed"] + counts["dropped_queue"] == 24

@@ -72,6 +72,8 @@ from .sparse_stereo import STEREO_KLT, sparse_stereo_depth
 
 
 MAX_EXTRAPOLATION_S = 1.0
+RECENT_FRAMES_S = 2.0  # how far back a keyframe adopted late is tracked through the frames since it
+CATCH_UP_STEPS = 4  # through at most this many of them (evenly spaced), ~2 ms each
 ORB_WIDER_SEARCH = 3.0  # the ORB mode's second search, when the first found too few inliers: this times the radius  # a longer gap between frames is bridged by one second of constant velocity
 
 
@@ -269,6 +271,8 @@ class StereoOdometry:
         self._generation = 0
         self._stats_lock = threading.Lock()
         self.budget = KeyframeBudget(cfg.rig.rate_hz, cfg.features.detect_scale)
+        # the last frames posed (stamp_ns, gray, T_world_cam): a keyframe adopted late is tracked through them
+        self._recent: collections.deque = collections.deque(maxlen=int(np.ceil(RECENT_FRAMES_S * cfg.rig.rate_hz)))
         self._calibration = calibration
 
     # -- public -------------------------------------------------------------------------------
@@ -286,9 +290,12 @@ class StereoOdometry:
         self.budget.observe(frame.stamp_ns, self._gap_s)
         guess = self._last @ se3_exp(self._velocity * min(self._gap_s, MAX_EXTRAPOLATION_S))
         klt, tracked = self._track_frame(gray, inverse(kf.T_world_cam) @ guess)
-        if self.cfg.odometry.async_keyframes:
-            return self._track_never_waiting(frame, gray, guess, klt, tracked, start)
-        return self._track_inline(frame, gray, guess, klt, tracked, start)
+        if not self.cfg.odometry.async_keyframes:
+            return self._track_inline(frame, gray, guess, klt, tracked, start)
+        result = self._track_never_waiting(frame, gray, guess, klt, tracked, start)
+        if result.posed:
+            self._recent.append((frame.stamp_ns, gray, result.T_world_cam))
+        return result
 
     def degraded(self) -> list[str]:
         """Why the odometry runs degraded now (empty when it does not): see :class:`KeyframeBudget`."""
@@ -443,10 +450,10 @@ class StereoOdometry:
                                                  self.budget.aliked_scale(), self.budget.lightglue(reason))
 
     def _background_keyframe(self, frame: StereoFrame, gray: np.ndarray, kf: _Keyframe, T_world_klt: np.ndarray,
-                             reason: str, scale: float, lightglue: bool) -> tuple[_Keyframe, np.ndarray]:
+                             reason: str, scale: float, lightglue: bool) -> tuple[_Keyframe, np.ndarray, int]:
         """Worker thread: the keyframe of ``frame`` (ALIKED at ``scale``), posed by LightGlue + PnP against ``kf`` when
         ``lightglue`` and that is strong and agrees with the tracker's pose ``T_world_klt``, else at that pose.
-        Returns the keyframe and ``T_world_klt``."""
+        Returns the keyframe, ``T_world_klt`` and the frame's stamp."""
         features = self._timed("aliked", self.extractor.extract, frame.left, scale=scale)
         depth = self._depth(frame)
         T = T_world_klt
@@ -457,7 +464,7 @@ class StereoOdometry:
                 T_lg = kf.T_world_cam @ lg.T_kf_cur
                 if np.linalg.norm(T_lg[:3, 3] - T_world_klt[:3, 3]) < self.cfg.odometry.max_step_m:
                     T = T_lg
-        return self._new_keyframe(gray, T, features, depth), T_world_klt
+        return self._new_keyframe(gray, T, features, depth), T_world_klt, frame.stamp_ns
 
     def _adopt_background_keyframe(self, wait: bool) -> bool:
         """Make the keyframe built in the background the current one (once it is ready, or waiting for it)."""
@@ -466,7 +473,7 @@ class StereoOdometry:
             return False
         self._background = None
         try:
-            keyframe, T_world_tracked = job.result()
+            keyframe, T_world_tracked, stamp_ns = job.result()
         except Exception as e:  # a failed background keyframe is dropped: tracking goes on with the old one
             log.warning("odometry: building a keyframe failed: %s", e)
             return False
@@ -479,9 +486,30 @@ class StereoOdometry:
             o = self._orb_points
             self._orb_points = _OrbPoints(o.points @ T_new_old[:3, :3].T + T_new_old[:3, 3], o.uv, o.desc)
         self._keyframe = keyframe
-        self._track = _Track(keyframe.image, np.arange(len(keyframe.points)), keyframe.uv.astype(np.float32))
+        self._track = self._catch_up(keyframe, T_world_tracked, stamp_ns)
         self.stats.keyframes += 1
         return True
+
+    def _catch_up(self, keyframe: _Keyframe, T_world_tracked: np.ndarray, stamp_ns: int) -> _Track:
+        """The tracks of a keyframe adopted after frames went on: its keypoints KLT-tracked from its image through
+        (at most ``CATCH_UP_STEPS`` of) the frames posed since, each search started at the points' projection under
+        that frame's pose relative to the keyframe's frame as the tracker posed it (``T_world_tracked``): one long
+        jump from an old image loses the points a few short steps keep."""
+        track = _Track(keyframe.image, np.arange(len(keyframe.points)), keyframe.uv.astype(np.float32))
+        later = [r for r in self._recent if r[0] > stamp_ns]
+        if not later:
+            return track
+        steps = [later[i] for i in np.unique(np.linspace(0, len(later) - 1, min(CATCH_UP_STEPS, len(later))).astype(int))]
+        T_kf_world = inverse(T_world_tracked)
+        for _, image, T_world_cam in steps:
+            T_cam_kf = inverse(T_kf_world @ T_world_cam)
+            p = keyframe.points[track.ids] @ T_cam_kf[:3, :3].T + T_cam_kf[:3, 3]
+            guess = track.uv.copy()
+            in_front = p[:, 2] > 0.1
+            guess[in_front] = self.intrinsics.project(p[in_front])
+            tracks = self._timed("klt", self.klt.track, track.image, track.uv, image, guess)
+            track = _Track(image, track.ids[tracks.ok], tracks.uv[tracks.ok])
+        return track
 
     def _depth(self, frame: StereoFrame) -> np.ndarray:
         return self._timed("depth", self.stereo.compute, frame.left, frame.right).depth

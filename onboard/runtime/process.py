@@ -244,10 +244,11 @@ class OnboardProcess:
         return frame
 
     def _estimate_loop(self) -> None:
-        while not self._stop.is_set():
-            item = self.queue.get(timeout=0.1)
-            if item is not None:
-                self._process(item)
+        with RealtimeSection(self.cfg.runtime.estimator_priority, "the frame-rate estimator"):
+            while not self._stop.is_set():
+                item = self.queue.get(timeout=0.1)
+                if item is not None:
+                    self._process(item)
 
     def _process(self, item: Received) -> None:
         """One frame: decode, estimate, send. Nothing it raises leaves this method: a frame that fails is counted
