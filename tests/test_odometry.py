@@ -53,8 +53,8 @@ def test_poses_follow_ground_truth_with_keyframes_along_the_way(indoor_frames, k
     assert odo.klt.params["winSize"] == (klt_window, klt_window)
     results = [odo.process(f) for f in frames]
     odo.close()
-    # every keyframe after the first is counted under the reason it was made for
-    assert sum(odo.stats.keyframe_reasons.values()) == odo.stats.keyframes - 1
+    # every keyframe after the first (adopted or dropped as too old) is counted under the reason it was made for
+    assert sum(odo.stats.keyframe_reasons.values()) == odo.stats.keyframes - 1 + odo.stats.keyframes_dropped
     assert set(odo.stats.keyframe_reasons) <= {"few tracked", "tracked ratio", "translation", "rotation", "weak klt"}
     assert results[0].method == "init" and results[0].is_keyframe
     assert sum(r.is_keyframe for r in results) >= 2, "the flight moves far enough for a second keyframe"
@@ -179,6 +179,10 @@ def test_the_keyframe_budget_cuts_back_when_frames_go_missing_and_recovers():
 
     budget = KeyframeBudget(rate_hz=20.0, detect_scale=0.625)
     t = 0
+    for gap in (0.05, 0.2, 0.05, 0.05):  # the start: frames missed behind the first (slow) one are no load
+        t += int(gap * 1e9)
+        budget.observe(t, gap)
+    assert budget.level == 0 and budget.share > 0.3
     for _ in range(60):  # every frame arrives
         t += 50_000_000
         budget.observe(t, 0.05)
@@ -189,7 +193,11 @@ def test_the_keyframe_budget_cuts_back_when_frames_go_missing_and_recovers():
     assert budget.level == 2 and budget.aliked_scale() == pytest.approx(0.375) and budget.spacing() == 1.5
     assert not budget.lightglue("rotation") and budget.lightglue("weak klt")
     assert "67 % of frames missed" in budget.reasons()[0]
-    for _ in range(200):  # all frames again: back down a level per calm window
+    for _ in range(60):  # all frames again for 3 s: the window empties of missed frames, a calm second after it
+        t += 50_000_000
+        budget.observe(t, 0.05)
+    assert budget.level == 2
+    for _ in range(45):  # back down a level per calm second
         t += 50_000_000
         budget.observe(t, 0.05)
     assert budget.level == 0 and budget.changes == 4  # 0 -> 1 -> 2 as the window filled, then 2 -> 1 -> 0

@@ -73,6 +73,7 @@ def run_odometry(frames: Iterable[StereoFrame], cfg: Config, out_dir: str | Path
         "name": name,
         "frames": len(results),
         "keyframes": odometry.stats.keyframes,
+        "keyframes_dropped": odometry.stats.keyframes_dropped,
         "keyframe_reasons": dict(odometry.stats.keyframe_reasons),
         "gicp_fallbacks": odometry.stats.gicp,
         "reinitialisations": odometry.reset_counter,

@@ -73,7 +73,7 @@ from .sparse_stereo import STEREO_KLT, sparse_stereo_depth
 
 MAX_EXTRAPOLATION_S = 1.0
 RECENT_FRAMES_S = 2.0  # how far back a keyframe adopted late is tracked through the frames since it
-CATCH_UP_STEPS = 4  # through at most this many of them (evenly spaced), ~2 ms each
+CATCH_UP_STEPS = 8  # through at most this many of them (evenly spaced), ~2 ms each
 ORB_WIDER_SEARCH = 3.0  # the ORB mode's second search, when the first found too few inliers: this times the radius  # a longer gap between frames is bridged by one second of constant velocity
 
 
@@ -138,6 +138,7 @@ class _OrbPoints:
 class OdometryStats:
     frames: int = 0
     keyframes: int = 0
+    keyframes_dropped: int = 0  # built in the background, not adopted: too few of their points reached the frame
     gicp: int = 0
     stage_s: dict[str, float] = field(default_factory=dict)
     # why keyframes were made: 'few tracked', 'tracked ratio', 'translation', 'rotation', 'weak klt'
@@ -149,15 +150,18 @@ class OdometryStats:
 
 class KeyframeBudget:
     """How much a background keyframe may cost, from how far the frame path falls behind: the share of frames
-    missing between the frames it gets (by their stamps and ``rig.rate_hz``) over the last ``WINDOW_S``.
+    missing between the frames it gets (by their stamps and ``rig.rate_hz``) over the last ``WINDOW_S``, judged once
+    a whole window has been seen (the first frame builds the first keyframe in line: the frames it makes miss are
+    no load).
 
     level 0 (share under ``RAISE[0]``): as configured. Level 1: ALIKED at ``SCALE[1]`` of its configured scale,
     LightGlue only for keyframes made because the KLT pose is weak. Level 2 (share over ``RAISE[1]``): ALIKED at
-    ``SCALE[2]``, and keyframes made at ``SPACING[2]`` times the configured distance and rotation. A level is left
-    once the share stayed under ``LOWER`` for a whole window.
+    ``SCALE[2]``, and keyframes made at ``SPACING[2]`` times the configured distance and rotation. Down one level
+    for every ``CALM_S`` that the share stays under ``LOWER``.
     """
 
     WINDOW_S = 3.0
+    CALM_S = 1.0
     RAISE = (0.10, 0.30)
     LOWER = 0.03
     SCALE = (1.0, 0.8, 0.6)
@@ -169,25 +173,29 @@ class KeyframeBudget:
         self.level = 0
         self.share = 0.0
         self._frames: collections.deque[tuple[float, int]] = collections.deque()  # (stamp s, frames missing before)
+        self._first: Optional[float] = None
         self._calm_since: Optional[float] = None
         self.changes = 0
 
     def observe(self, stamp_ns: int, gap_s: float) -> None:
         """A frame that reached the tracker ``gap_s`` after the previous one."""
         t = stamp_ns / 1e9
+        self._first = t if self._first is None else self._first
         self._frames.append((t, max(0, int(round(gap_s * self.rate_hz)) - 1)))
         while self._frames and self._frames[0][0] < t - self.WINDOW_S:
             self._frames.popleft()
         missing = sum(m for _, m in self._frames)
         self.share = missing / (missing + len(self._frames))
+        if t - self._first < self.WINDOW_S:
+            return
         level = 2 if self.share > self.RAISE[1] else 1 if self.share > self.RAISE[0] else 0
         if level > self.level:
             self.level, self._calm_since = level, None
             self.changes += 1
         elif self.level and self.share < self.LOWER:
             self._calm_since = t if self._calm_since is None else self._calm_since
-            if t - self._calm_since >= self.WINDOW_S:
-                self.level, self._calm_since = self.level - 1, None
+            if t - self._calm_since >= self.CALM_S:
+                self.level, self._calm_since = self.level - 1, t
                 self.changes += 1
         else:
             self._calm_since = None
@@ -467,7 +475,8 @@ class StereoOdometry:
         return self._new_keyframe(gray, T, features, depth), T_world_klt, frame.stamp_ns
 
     def _adopt_background_keyframe(self, wait: bool) -> bool:
-        """Make the keyframe built in the background the current one (once it is ready, or waiting for it)."""
+        """Make the keyframe built in the background the current one (once it is ready, or waiting for it), unless it
+        was built so long ago that fewer of its points reach this frame than the old keyframe's still tracked."""
         job = self._background
         if job is None or not (wait or job.done()):
             return False
@@ -479,6 +488,12 @@ class StereoOdometry:
             return False
         if self._background_generation != self._generation:  # started before a loss: its pose chain is gone
             return False
+        track = self._catch_up(keyframe, T_world_tracked, stamp_ns)
+        o = self.cfg.odometry
+        if self._orb_points is None and len(track.ids) < min(o.tracker_min_points, len(self._track.ids)):
+            # built too long ago: fewer of its points reach this frame than the old keyframe still tracks
+            self.stats.keyframes_dropped += 1
+            return False
         if self._orb_points is not None:
             # ORB mode goes on from the new keyframe (unless KLT tracks it well): its points keep where they were seen
             # from the keyframe's frame as the tracker posed it, and so move with the keyframe's LightGlue pose
@@ -486,7 +501,7 @@ class StereoOdometry:
             o = self._orb_points
             self._orb_points = _OrbPoints(o.points @ T_new_old[:3, :3].T + T_new_old[:3, 3], o.uv, o.desc)
         self._keyframe = keyframe
-        self._track = self._catch_up(keyframe, T_world_tracked, stamp_ns)
+        self._track = track
         self.stats.keyframes += 1
         return True
 
