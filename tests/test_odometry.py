@@ -186,12 +186,11 @@ def test_the_keyframe_budget_cuts_back_when_frames_go_missing_and_recovers():
     for _ in range(60):  # every frame arrives
         t += 50_000_000
         budget.observe(t, 0.05)
-    assert budget.level == 0 and budget.reasons() == [] and budget.lightglue("rotation")
+    assert budget.level == 0 and budget.reasons() == [] and budget.aliked_scale() == 0.625
     for _ in range(30):  # one frame in three arrives: two thirds missing
         t += 150_000_000
         budget.observe(t, 0.15)
     assert budget.level == 2 and budget.aliked_scale() == pytest.approx(0.375) and budget.spacing() == 1.5
-    assert not budget.lightglue("rotation") and budget.lightglue("weak klt")
     assert "67 % of frames missed" in budget.reasons()[0]
     for _ in range(60):  # all frames again for 3 s: the window empties of missed frames, a calm second after it
         t += 50_000_000

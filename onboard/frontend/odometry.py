@@ -14,9 +14,10 @@
 Two ways to make keyframes:
 
 - ``async_keyframes`` (default, the onboard process): the frame path never waits and never runs a
-  network. The frame's KLT pose goes out at once and the keyframe (ALIKED, dense depth, LightGlue +
-  PnP against the previous keyframe when that is strong and agrees) is built in a background thread
-  at lower priority; frames keep tracking the old keyframe until it is ready. When the tracked
+  network. The frame's KLT pose goes out at once and the keyframe (ALIKED, dense depth; posed by
+  LightGlue + PnP against the previous keyframe when the tracker's pose was weak and that is strong
+  and agrees, else at the tracker's pose) is built in a background thread at lower priority; frames
+  keep tracking the old keyframe until it is ready. When the tracked
   points thin out (under ``tracker_min_points``) Shi-Tomasi corners with a sparse stereo depth
   (``sparse_stereo.py``, about a millisecond) are added to the keyframe's points; when even then
   KLT keeps fewer than that with a weak pose (the image shears too much for its window, as on a
@@ -154,10 +155,9 @@ class KeyframeBudget:
     a whole window has been seen (the first frame builds the first keyframe in line: the frames it makes miss are
     no load).
 
-    level 0 (share under ``RAISE[0]``): as configured. Level 1: ALIKED at ``SCALE[1]`` of its configured scale,
-    LightGlue only for keyframes made because the KLT pose is weak. Level 2 (share over ``RAISE[1]``): ALIKED at
-    ``SCALE[2]``, and keyframes made at ``SPACING[2]`` times the configured distance and rotation. Down one level
-    for every ``CALM_S`` that the share stays under ``LOWER``.
+    level 0 (share under ``RAISE[0]``): as configured. Level 1: ALIKED at ``SCALE[1]`` of its configured scale.
+    Level 2 (share over ``RAISE[1]``): ALIKED at ``SCALE[2]``, and keyframes made at ``SPACING[2]`` times the
+    configured distance and rotation. Down one level for every ``CALM_S`` that the share stays under ``LOWER``.
     """
 
     WINDOW_S = 3.0
@@ -203,18 +203,14 @@ class KeyframeBudget:
     def aliked_scale(self) -> float:
         return max(0.25, self.detect_scale * self.SCALE[self.level])
 
-    def lightglue(self, reason: str) -> bool:
-        """Whether a keyframe made for ``reason`` is posed by LightGlue + PnP (else at its KLT pose)."""
-        return self.level == 0 or reason == "weak klt"
-
     def spacing(self) -> float:
         return self.SPACING[self.level]
 
     def reasons(self) -> list[str]:
         if not self.level:
             return []
-        return [f"keyframes cut back: level {self.level} (ALIKED at scale {self.aliked_scale():.2f}, LightGlue only "
-                f"when KLT is weak{', keyframes %.1fx farther apart' % self.spacing() if self.spacing() > 1 else ''})"
+        return [f"keyframes cut back: level {self.level} (ALIKED at scale {self.aliked_scale():.2f}"
+                f"{', keyframes %.1fx farther apart' % self.spacing() if self.spacing() > 1 else ''})"
                 f": {100 * self.share:.0f} % of frames missed in the last {self.WINDOW_S:g} s"]
 
 
@@ -454,13 +450,17 @@ class StereoOdometry:
     def _start_background_keyframe(self, frame: StereoFrame, gray: np.ndarray, kf: _Keyframe,
                                    T_world_klt: np.ndarray, reason: str) -> None:
         self._background_generation = self._generation
+        # LightGlue poses a keyframe only where the tracker's own pose is weak: where both have points, the tracker's
+        # PnP on sub-pixel KLT tracks against the same keyframe is the better one (drone flight, quiet: ATE
+        # 0.009-0.012 m against 0.015-0.028 m with LightGlue poses for every keyframe)
         self._background = self._executor.submit(self._background_keyframe, frame, gray, kf, T_world_klt, reason,
-                                                 self.budget.aliked_scale(), self.budget.lightglue(reason))
+                                                 self.budget.aliked_scale(), reason == "weak klt")
 
     def _background_keyframe(self, frame: StereoFrame, gray: np.ndarray, kf: _Keyframe, T_world_klt: np.ndarray,
                              reason: str, scale: float, lightglue: bool) -> tuple[_Keyframe, np.ndarray, int]:
         """Worker thread: the keyframe of ``frame`` (ALIKED at ``scale``), posed by LightGlue + PnP against ``kf`` when
-        ``lightglue`` and that is strong and agrees with the tracker's pose ``T_world_klt``, else at that pose.
+        ``lightglue`` (the tracker's pose was weak) and that is strong and agrees with the tracker's pose
+        ``T_world_klt``, else at that pose.
         Returns the keyframe, ``T_world_klt`` and the frame's stamp."""
         features = self._timed("aliked", self.extractor.extract, frame.left, scale=scale)
         depth = self._depth(frame)
