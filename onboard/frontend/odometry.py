@@ -22,7 +22,7 @@ Two ways to make keyframes:
   (``sparse_stereo.py``, about a millisecond) are added to the keyframe's points; when even then
   KLT keeps fewer than that with a weak pose (the image shears too much for its window, as on a
   road at 10 Hz), the tracker switches to ORB keypoints matched frame to frame near their predicted
-  positions (``orb_matching.py``, ~15 ms a frame with their sparse stereo depth), their 3D points
+  positions (``orb_matching.py``, ~35 ms a frame with their sparse stereo depth), their 3D points
   in the keyframe's frame, and goes back to KLT when a keyframe it adopts tracks well. When
   KLT (or ORB) from the previous frame gives no pose, KLT straight from the keyframe's image is
   tried; when that fails too, the tracker re-anchors: a keyframe of this frame's corners and ORB
@@ -62,7 +62,7 @@ import numpy as np
 from ..config import Config
 from ..depth.stereo import StereoDepth, make_stereo_depth, to_gray
 from ..geometry.camera import StereoCalibration
-from ..geometry.se3 import inverse, rotation_angle_deg, se3_exp, se3_log
+from ..geometry.se3 import inverse, rotation_angle_deg, se3_exp, se3_log, transform_points
 from ..io.errors import log
 from ..io.frames import StereoFrame
 from .features import REPO_MODELS, AlikedExtractor, Features, LightGlueMatcher
@@ -72,10 +72,10 @@ from .prior_pose import PriorPose, register_depth, solve_pnp
 from .sparse_stereo import STEREO_KLT, sparse_stereo_depth
 
 
-MAX_EXTRAPOLATION_S = 1.0
+MAX_EXTRAPOLATION_S = 1.0  # a longer gap between frames is bridged by one second of constant velocity
 RECENT_FRAMES_S = 2.0  # how far back a keyframe adopted late is tracked through the frames since it
 CATCH_UP_STEPS = 8  # through at most this many of them (evenly spaced), ~2 ms each
-ORB_WIDER_SEARCH = 3.0  # the ORB mode's second search, when the first found too few inliers: this times the radius  # a longer gap between frames is bridged by one second of constant velocity
+ORB_WIDER_SEARCH = 3.0  # the ORB mode's second search, when the first found too few inliers: this times the radius
 
 
 @dataclass(frozen=True)
@@ -346,7 +346,7 @@ class StereoOdometry:
                                     self.cfg.odometry.max_point_depth_m, self._median_disparity(T_kf_cur), self.stereo_klt)
         keep = depth > 0
         p_cur = self.intrinsics.unproject(uv[keep].astype(np.float64), depth[keep])
-        return _OrbPoints(p_cur @ T_kf_cur[:3, :3].T + T_kf_cur[:3, 3], uv[keep], desc[keep])
+        return _OrbPoints(transform_points(T_kf_cur, p_cur), uv[keep], desc[keep])
 
     def _start_orb_mode(self, frame: StereoFrame, gray: np.ndarray, T_kf_cur: np.ndarray) -> None:
         uv, desc = self.orb.detect(gray)
@@ -359,11 +359,7 @@ class StereoOdometry:
         stereo depth) are the points for the next frame."""
         prev = self._orb_points
         uv, desc = self.orb.detect(gray)
-        T_guess_kf = inverse(T_kf_guess)
-        p = prev.points @ T_guess_kf[:3, :3].T + T_guess_kf[:3, 3]
-        predicted = np.full((len(p), 2), np.nan, np.float32)
-        in_front = p[:, 2] > 0.1
-        predicted[in_front] = self.intrinsics.project(p[in_front])
+        predicted = self._projected(prev.points, T_kf_guess, None)
         rows_prev, rows_cur = self.orb.match(prev.desc, predicted, uv, desc)
         prior = solve_pnp(prev.points[rows_prev], uv[rows_cur], self.intrinsics, self.cfg.prior_pose)
         if prior is None or prior.inliers < self.cfg.prior_pose.min_inliers:  # a bad guess (a jump): search wider
@@ -373,11 +369,7 @@ class StereoOdometry:
                 (rows_prev, rows_cur), prior = wide, wide_prior
         if prior is None:  # the points stay for the next frame
             return None, 0
-        T_cur_kf = inverse(prior.T_kf_cur)
-        q = prev.points[rows_prev] @ T_cur_kf[:3, :3].T + T_cur_kf[:3, 3]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            err = np.linalg.norm(self.intrinsics.project(q) - uv[rows_cur], axis=1)
-        inl = (q[:, 2] > 0) & (err < 2 * self.cfg.prior_pose.reprojection_px)
+        inl = self._inliers(prev.points[rows_prev], uv[rows_cur], prior.T_kf_cur)
         rows_prev, rows_cur = rows_prev[inl], rows_cur[inl]
         room = max(0, self.cfg.odometry.orb_points - len(rows_cur))  # the strongest unmatched keypoints fill it
         fresh = np.setdiff1d(np.arange(len(uv)), rows_cur)[:room]
@@ -390,7 +382,7 @@ class StereoOdometry:
         """Where a sparse stereo search starts: the disparity of the tracked points' median depth in this frame."""
         T_cur_kf = inverse(T_kf_cur)
         points = self._orb_points.points if self._orb_points is not None else self._keyframe.points[self._track.ids]
-        z = (points @ T_cur_kf[:3, :3].T + T_cur_kf[:3, 3])[:, 2]
+        z = transform_points(T_cur_kf, points)[:, 2]
         z = np.median(z[z > 0]) if (z > 0).any() else depth_hint_m
         return self.intrinsics.fx * self._calibration.baseline_m / float(z) if z else 0.0
 
@@ -498,8 +490,8 @@ class StereoOdometry:
             # ORB mode goes on from the new keyframe (unless KLT tracks it well): its points keep where they were seen
             # from the keyframe's frame as the tracker posed it, and so move with the keyframe's LightGlue pose
             T_new_old = inverse(T_world_tracked) @ self._keyframe.T_world_cam
-            o = self._orb_points
-            self._orb_points = _OrbPoints(o.points @ T_new_old[:3, :3].T + T_new_old[:3, 3], o.uv, o.desc)
+            orb = self._orb_points
+            self._orb_points = _OrbPoints(transform_points(T_new_old, orb.points), orb.uv, orb.desc)
         self._keyframe = keyframe
         self._track = track
         self.stats.keyframes += 1
@@ -517,11 +509,7 @@ class StereoOdometry:
         steps = [later[i] for i in np.unique(np.linspace(0, len(later) - 1, min(CATCH_UP_STEPS, len(later))).astype(int))]
         T_kf_world = inverse(T_world_tracked)
         for _, image, T_world_cam in steps:
-            T_cam_kf = inverse(T_kf_world @ T_world_cam)
-            p = keyframe.points[track.ids] @ T_cam_kf[:3, :3].T + T_cam_kf[:3, 3]
-            guess = track.uv.copy()
-            in_front = p[:, 2] > 0.1
-            guess[in_front] = self.intrinsics.project(p[in_front])
+            guess = self._projected(keyframe.points[track.ids], T_kf_world @ T_world_cam, track.uv)
             tracks = self._timed("klt", self.klt.track, track.image, track.uv, image, guess)
             track = _Track(image, track.ids[tracks.ok], tracks.uv[tracks.ok])
         return track
@@ -537,24 +525,33 @@ class StereoOdometry:
         kf, track = self._keyframe, self._track
         if from_keyframe:
             track = _Track(kf.image, np.arange(len(kf.uv)), kf.uv.astype(np.float32))
-        T_guess_kf = inverse(T_kf_guess)
-        predicted = kf.points[track.ids] @ T_guess_kf[:3, :3].T + T_guess_kf[:3, 3]
-        in_front = predicted[:, 2] > 0.1
-        uv_guess = track.uv.copy()
-        uv_guess[in_front] = self.intrinsics.project(predicted[in_front])
+        uv_guess = self._projected(kf.points[track.ids], T_kf_guess, track.uv)
         tracks = self._timed("klt", self.klt.track, track.image, track.uv, gray, uv_guess)
         ids, uv = track.ids[tracks.ok], tracks.uv[tracks.ok]
         prior = self._timed("pnp", solve_pnp, kf.points[ids], uv, self.intrinsics, self.cfg.prior_pose)
         if prior is None:
             self._track = _Track(gray, ids, uv)
             return None, len(ids)
-        T_cur_kf = inverse(prior.T_kf_cur)
-        p = kf.points[ids] @ T_cur_kf[:3, :3].T + T_cur_kf[:3, 3]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            err = np.linalg.norm(self.intrinsics.project(p) - uv, axis=1)
-        keep = (p[:, 2] > 0) & (err < 2 * self.cfg.prior_pose.reprojection_px)
+        keep = self._inliers(kf.points[ids], uv, prior.T_kf_cur)
         self._track = _Track(gray, ids[keep], uv[keep])
         return prior, int(keep.sum())
+
+    def _projected(self, points_kf: np.ndarray, T_kf_cam: np.ndarray, fallback: Optional[np.ndarray]) -> np.ndarray:
+        """Pixels (N, 2) float32 of keyframe-frame points (N, 3) seen by a camera at ``T_kf_cam``; where a point is
+        behind it (or within 10 cm), ``fallback``'s row, or NaN without one."""
+        p = transform_points(inverse(T_kf_cam), points_kf)
+        uv = np.full((len(p), 2), np.nan, np.float32) if fallback is None else np.array(fallback, np.float32)
+        in_front = p[:, 2] > 0.1
+        uv[in_front] = self.intrinsics.project(p[in_front])
+        return uv
+
+    def _inliers(self, points_kf: np.ndarray, uv: np.ndarray, T_kf_cur: np.ndarray) -> np.ndarray:
+        """(N,) bool: keyframe-frame points that reproject within twice the RANSAC threshold of their pixels (N, 2) in
+        a camera at ``T_kf_cur``."""
+        p = transform_points(inverse(T_kf_cur), points_kf)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            err = np.linalg.norm(self.intrinsics.project(p) - uv, axis=1)
+        return (p[:, 2] > 0) & (err < 2 * self.cfg.prior_pose.reprojection_px)
 
     def _acceptable(self, prior: PriorPose) -> bool:
         """A usable relative pose: quality over ``min_quality`` and no jump from the previous frame."""
@@ -602,7 +599,7 @@ class StereoOdometry:
             return
         p_cur = self.intrinsics.unproject(uv[keep].astype(np.float64), depth[keep])
         ids = len(kf.points) + np.arange(len(p_cur))
-        kf.points = np.vstack([kf.points, p_cur @ T_kf_cur[:3, :3].T + T_kf_cur[:3, 3]])
+        kf.points = np.vstack([kf.points, transform_points(T_kf_cur, p_cur)])
         self._track = _Track(gray, np.concatenate([track.ids, ids]), np.vstack([track.uv, uv[keep]]))
 
     def _count_reason(self, reason: str) -> None:
