@@ -36,3 +36,7 @@ odometry:
   min_tracked_ratio: 0.1
   max_translation_m: 2.0
   klt_window_px: 15
+# Mapping keyframes: a car at ~8 m/s covers in 0.4 s what the drone covers in 0.3 s at 0.75 m/s; on 2 CPU cores a
+# mapping keyframe costs ~4 s, so every 3 m (the paper tracks every 2nd frame, ~1.6 m, on a GPU).
+gs:
+  keyframe_translation_m: 3.0

@@ -159,19 +159,85 @@ class OdometryConfig(_Section):
 
 
 class TrackingConfig(_Section):
-    """Gaussian-splatting tracking: Adam on the current pose, L = L_render + alpha * L_warp."""
+    """Gaussian-splatting tracking of a mapping keyframe (paper eq. 4-7): Adam on its pose alone, the map frozen,
+    L = L_render + alpha * L_warp; L_render = lambda_color * masked L1 color + lambda_depth * masked L1 depth (mask:
+    silhouette > silhouette_threshold); L_warp = L_FP + gamma * L_FM over the LightGlue matches to the previous
+    mapping keyframe."""
 
-    iterations: int = Field(default=50, gt=0)
+    iterations: int = Field(default=50, gt=0, description="at most this many Adam steps (early stop, lowest loss kept)")
     lambda_color: float = Field(default=1.0, ge=0)
     lambda_depth: float = Field(default=0.2, ge=0)
     gamma: float = Field(default=10.0, ge=0, description="weight of the descriptor term in L_warp")
     alpha: float = Field(default=10.0, ge=0, description="weight of L_warp")
     silhouette_threshold: float = Field(default=0.99, gt=0, lt=1)
     frame_interval: int = Field(default=2, gt=0, description="paper: 2 on KITTI, 5 on EuRoC")
+    lr_rotation: float = Field(default=4e-4, gt=0, description="Adam learning rate of the rotation (rad)")
+    lr_translation: float = Field(default=2e-3, gt=0, description="Adam learning rate of the translation (m)")
+    render_loss: bool = Field(default=True, description="use L_render (off: warp loss alone, for the ablation)")
+    warp_loss: bool = Field(default=True, description="use L_warp (off: render loss alone, for the ablation)")
+    max_keypoint_depth_m: float = Field(default=30.0, gt=0, description="keypoints farther away are masked out")
+    min_coverage: float = Field(default=0.2, ge=0, le=1, description="less of the view under the silhouette mask: "
+                                "the map cannot track this keyframe (rejected)")
+    patience: int = Field(default=8, ge=1, description="early stop after this many steps without a 0.1 % better loss")
+    max_jump_m: float = Field(default=0.1, gt=0, description="a tracked pose farther than this from its start is "
+                              "rejected (the odometry pose stands)")
+    max_jump_deg: float = Field(default=2.0, gt=0, description="the same for the rotation")
 
 
 class MappingConfig(_Section):
-    iterations: int = Field(default=100, gt=0, description="optimization iterations per keyframe")
+    """Gaussian mapping on the mapping keyframes (poses frozen; Adam on the Gaussians over a window of keyframes)."""
+
+    iterations: int = Field(default=100, gt=0, description="optimization iterations per keyframe (paper 100)")
+    window_overlap: int = Field(default=4, ge=0, description="window: the keyframes seeing most of the newest's points")
+    window_random: int = Field(default=2, ge=0, description="window: random older keyframes added")
+    lr_means: float = Field(default=1e-4, gt=0)
+    lr_colors: float = Field(default=2.5e-3, gt=0)
+    lr_opacity: float = Field(default=0.05, gt=0)
+    lr_scales: float = Field(default=5e-3, gt=0, description="the original 3DGS's (the released code's 1e-3 leaves "
+                             "the seeds as blurred as they start within 100 iterations)")
+    ssim_weight: float = Field(default=0.2, ge=0, le=1, description="color loss: (1 - w) L1 + w (1 - SSIM)")
+    color_weight: float = Field(default=0.5, ge=0, description="weight of the color loss beside the depth L1")
+    seed_stride_px: int = Field(default=2, ge=1, description="seed a Gaussian every N rendered pixels")
+    seed_radius_px: float = Field(default=2.0, gt=0, description="seed radius: this many render pixels' footprint "
+                                  "(depth / focal each). 2 = one seeding cell at the default stride; the released "
+                                  "code's one pixel leaves most of the view under the 0.99 silhouette tracking mask")
+    seed_max_depth_m: float = Field(default=30.0, gt=0, description="stereo depths beyond are not seeded")
+    seed_silhouette: float = Field(default=0.5, gt=0, le=1, description="seed where the rendered silhouette is lower")
+    seed_depth_error: float = Field(default=0.1, gt=0, description="or where the rendered depth lies behind the "
+                                    "stereo depth by more than this relative error")
+    seed_opacity: float = Field(default=0.5, gt=0, lt=1)
+    prune_opacity: float = Field(default=0.005, gt=0, lt=1, description="Gaussians less opaque are removed")
+    prune_scale_factor: float = Field(default=10.0, gt=1, description="Gaussians grown larger than this times their "
+                                      "seed radius are removed")
+
+
+class GaussianMapConfig(_Section):
+    """The Gaussian map beside the odometry: which keyframes map, at what resolution, and how the live mapping
+    process is run."""
+
+    enabled: bool = Field(default=True, description="false: the keyframe odometry alone")
+    keyframe_translation_m: float = Field(default=0.3, gt=0, description="a mapping keyframe after this distance "
+                                          "from the last one")
+    keyframe_rotation_deg: float = Field(default=10.0, gt=0, description="or after this rotation")
+    render_scale: float = Field(default=0.5, gt=0, le=1, description="tracking and mapping render the image at "
+                                "this scale (0.5: 320x240 from 640x480)")
+    max_correction_m: float = Field(default=1.0, gt=0, description="a correction of the frame-rate poses larger "
+                                    "than this is a re-initialisation (reset_counter + 1)")
+    seed: int = Field(default=0, description="random choice of older window keyframes (offline runs are "
+                      "deterministic for a seed)")
+    live: bool = Field(default=True, description="the onboard process: tracking and mapping in their own OS process "
+                       "at lower priority (false: in the frame's call, offline runs)")
+    live_backlog: int = Field(default=2, ge=1, description="mapping keyframes waiting for the mapping process; "
+                              "when full the oldest is dropped (counted)")
+    live_nice: int = Field(default=10, ge=0, le=19, description="the mapping process's nice value")
+    live_threads: int = Field(default=1, ge=1, description="numba / torch threads of the mapping process")
+    live_mapping_iterations: Optional[int] = Field(default=20, gt=0, description="mapping.iterations in the mapping "
+                                                   "process (null: mapping.iterations); on a few CPU cores the "
+                                                   "paper's 100 cannot keep up with a flight")
+    live_tracking_iterations: Optional[int] = Field(default=20, gt=0, description="tracking.iterations there "
+                                                    "(null: tracking.iterations)")
+    live_start_timeout_s: float = Field(default=120.0, gt=0, description="how long the mapping process may take to "
+                                        "start (loading the models and compiling the renderer)")
 
 
 class SubmapConfig(_Section):
@@ -301,6 +367,7 @@ class Config(_Section):
     odometry: OdometryConfig = OdometryConfig()
     tracking: TrackingConfig = TrackingConfig()
     mapping: MappingConfig = MappingConfig()
+    gs: GaussianMapConfig = GaussianMapConfig()
     submap: SubmapConfig = SubmapConfig()
     loop: LoopConfig = LoopConfig()
     zenoh: ZenohConfig = ZenohConfig()

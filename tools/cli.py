@@ -127,7 +127,7 @@ def _cmd_onboard(a) -> int:
     import threading
 
     from onboard.config import load_config
-    from onboard.frontend.odometry import StereoOdometry
+    from onboard.pipeline import SlamEstimator
     from onboard.runtime.process import OnboardProcess
 
     overrides = list(a.overrides)
@@ -138,16 +138,21 @@ def _cmd_onboard(a) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    process = OnboardProcess(cfg, StereoOdometry(cfg), log_path=a.log).start()
+    if cfg.gs.enabled:
+        print("onboard: starting the mapping process", flush=True)
+    process = OnboardProcess(cfg, SlamEstimator(cfg, map_dir=a.map_out), log_path=a.log).start()
     print(f"onboard: listening on {cfg.zenoh.prefix}/camera/stereo (zenoh {cfg.zenoh.mode}, listen {cfg.zenoh.listen}, "
           f"connect {cfg.zenoh.connect}); MAVLink to {cfg.mavlink.connection}; log {a.log}", flush=True)
     print("onboard: ready", flush=True)
     while not stop.wait(a.print_every) and not process.failed.is_set():
         st = process.status()
         f = st["frames"]
+        m = st.get("mapping")
+        mapping = "" if m is None else (f"; map: {m['processed']} of {m['submitted']} mapping keyframes, "
+                                        f"{m['dropped_backlog']} dropped, {m['gaussians']} Gaussians")
         print(f"onboard: {st['tracking']}; frames received {f['received']}, processed {f['processed']}, dropped "
               f"{f['dropped_queue']}, skipped {sum(f[k] for k in OnboardProcess.SKIP_KINDS)}; latency p50 "
-              f"{st['latency_receive_to_mavlink']['p50_ms']} ms", flush=True)
+              f"{st['latency_receive_to_mavlink']['p50_ms']} ms{mapping}", flush=True)
     final = process.stop()
     print("onboard: stopped; final status " + json.dumps(final), flush=True)
     if process.failed.is_set():
@@ -238,6 +243,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--connect", action="append", default=[], help="Zenoh endpoint to connect to")
     b.add_argument("--mavlink", help="pymavlink connection (default: the config's mavlink.connection)")
     b.add_argument("--log", help="flight log (.mcap) of what the process publishes")
+    b.add_argument("--map-out", help="folder the Gaussian map (gaussians.ply, keyframes.tum) is saved to at the end")
     b.add_argument("--print-every", type=float, default=5.0, help="seconds between status lines")
     b.add_argument("overrides", nargs="*", metavar="key.sub=value")
     b.set_defaults(func=_cmd_onboard)

@@ -20,7 +20,7 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Optional
 
 import numpy as np
 
@@ -64,9 +64,10 @@ class OnboardSubprocess:
     """``lsg onboard`` as a child process, its output relayed with a prefix."""
 
     def __init__(self, config: str, overrides: list[str], log: Path, mavlink: str,
-                 endpoint: str = ZENOH_ENDPOINT) -> None:
+                 endpoint: str = ZENOH_ENDPOINT, map_dir: Optional[Path] = None) -> None:
         cmd = [sys.executable, "-m", "tools.cli", "onboard", "--config", config, "--listen", endpoint,
-               "--mavlink", mavlink, "--log", str(log), "--print-every", "5", *overrides]
+               "--mavlink", mavlink, "--log", str(log), "--print-every", "5",
+               *(["--map-out", str(map_dir)] if map_dir is not None else []), *overrides]
         self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1,
                                      env={**os.environ, "PYTHONUNBUFFERED": "1"})
         self.ready = threading.Event()
@@ -91,13 +92,13 @@ class OnboardSubprocess:
             self.proc.kill()
             raise RuntimeError("the onboard process did not start:\n" + "\n".join(self.lines[-20:]))
 
-    def terminate(self, timeout: float = 30.0) -> dict:
+    def terminate(self, timeout: float = 150.0) -> dict:
         self.proc.send_signal(signal.SIGTERM)
         try:
             self.proc.wait(timeout)
         except subprocess.TimeoutExpired:
             self.proc.kill()
-            raise RuntimeError("the onboard process did not stop within 30 s of SIGTERM") from None
+            raise RuntimeError(f"the onboard process did not stop within {timeout:g} s of SIGTERM") from None
         self._reader.join(5)
         if self.proc.returncode != 0:
             raise RuntimeError(f"the onboard process exited with {self.proc.returncode}:\n" + "\n".join(self.lines[-20:]))
@@ -150,9 +151,9 @@ def fly_flight(cfg: Config, config_path: str, overrides: list[str], log: Path, o
     # the autopilot stand-in receives at the transport's priority (a real autopilot has its own processor)
     listener = MavlinkListener(f"udpin:127.0.0.1:{mavlink_port}", cfg.zenoh.realtime_priority).start()
     onboard = OnboardSubprocess(config_path, overrides, out / "onboard.mcap", f"udpout:127.0.0.1:{mavlink_port}",
-                                zenoh_endpoint)
+                                zenoh_endpoint, out / "map" if cfg.gs.enabled else None)
     try:
-        onboard.wait_ready(120)
+        onboard.wait_ready(cfg.gs.live_start_timeout_s + 120)
         print(f"[3/5] replaying the flight over Zenoh in real time ({cfg.rig.rate_hz:g} Hz) into the onboard process",
               flush=True)
         zcfg = ZenohConfig(prefix=cfg.zenoh.prefix, connect=[zenoh_endpoint],
@@ -216,6 +217,8 @@ def fly_flight(cfg: Config, config_path: str, overrides: list[str], log: Path, o
         "tracker_ms_p50": float(np.percentile([r["compute_ms"] for r in records if not r["keyframe"]] or [0], 50)),
         "keyframes_per_s": sum(r["keyframe"] for r in records) / duration_s if duration_s else None,
         "degraded_statuses": sum(bool(s.get("degraded")) for s in read_flight_log(out / "onboard.mcap")["/slam/status"]),
+        "mapping": final.get("mapping"),
+        "map_ply": str(out / "map" / "gaussians.ply") if (out / "map" / "gaussians.ply").exists() else None,
         "wall_s": time.perf_counter() - t0,
         "report": str(paths["markdown"]),
         "plot": str(paths["plot"]),
@@ -238,6 +241,17 @@ def run_main_job(cfg: Config, config_path: str, overrides: list[str], out: Path,
     return summary
 
 
+def _map_rows(s: dict) -> list[str]:
+    m = s.get("mapping")
+    if not m:
+        return ["| Gaussian map | off (gs.enabled: false) |"]
+    kept = 100 * m["processed"] / m["submitted"] if m["submitted"] else 0.0
+    return [f"| mapping keyframes mapped / offered (dropped from the backlog) | {m['processed']} / {m['submitted']} "
+            f"({kept:.0f} %; {m['dropped_backlog']} dropped) |",
+            f"| GS tracking: tracked / rejected / skipped | {m['tracked']} / {m['rejected']} / {m['skipped']} |",
+            f"| Gaussians in the map | {m['gaussians']} ({s.get('map_ply')}) |"]
+
+
 def format_main_summary(s: dict) -> str:
     drift = "n/a" if s["kitti_translation_pct"] is None else f"{s['kitti_translation_pct']:.2f} %"
     return "\n".join([
@@ -254,6 +268,7 @@ def format_main_summary(s: dict) -> str:
         f"| longest gap between poses / gaps over 300 ms | {s['longest_gap_ms']:.0f} ms / {s['gaps_over_300ms']} |",
         f"| pose age when sent (image -> ODOMETRY out) | p50 {s['pose_age_ms']['p50']:.1f} ms, p99 "
         f"{s['pose_age_ms']['p99']:.1f} ms, max {s['pose_age_ms']['max']:.1f} ms; {s['withheld_stale']} withheld |",
+        *_map_rows(s),
         f"| wall time | {s['wall_s']:.0f} s |",
         "",
         f"report: {s['report']}; plot: {s['plot']}; onboard flight log: {s['flight_log']}",

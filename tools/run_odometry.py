@@ -1,5 +1,6 @@
-"""``lsg odometry``: the stereo odometry over a whole sequence -> TUM + KITTI trajectories, per-frame
-log, evaluation report when the sequence has ground truth, and latency figures."""
+"""``lsg odometry``: the stereo odometry (with the Gaussian map unless ``gs.enabled=false``, mapped in the frame's
+call) over a whole sequence -> TUM + KITTI trajectories, per-frame log, the map (``map/gaussians.ply``,
+``map/keyframes.tum``), evaluation report when the sequence has ground truth, and latency figures."""
 
 from __future__ import annotations
 
@@ -10,9 +11,10 @@ from typing import Callable, Iterable, Optional
 import numpy as np
 
 from onboard.config import Config
-from onboard.frontend.odometry import OdometryResult, StereoOdometry
+from onboard.frontend.odometry import OdometryResult
 from onboard.io.frames import StereoFrame
 from onboard.io.trajectory_files import write_kitti_poses, write_kitti_times, write_tum
+from onboard.pipeline import SlamEstimator
 
 
 def latency_summary(results: list[OdometryResult]) -> dict:
@@ -37,18 +39,19 @@ def latency_summary(results: list[OdometryResult]) -> dict:
 
 def run_odometry(frames: Iterable[StereoFrame], cfg: Config, out_dir: str | Path, total: Optional[int] = None,
                  progress: Optional[Callable[[int, int], None]] = None, name: str = "odometry") -> dict:
-    """Run :class:`StereoOdometry` over ``frames``; write ``trajectory.tum``, ``trajectory_kitti.txt`` +
+    """Run :class:`SlamEstimator` (mapping in line) over ``frames``; write ``trajectory.tum``, ``trajectory_kitti.txt`` +
     ``times.txt``, ``frames.jsonl``, ``summary.json`` and, with ground truth, ``report/``. Returns the summary."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    odometry: Optional[StereoOdometry] = None
+    odometry: Optional[SlamEstimator] = None
     results: list[OdometryResult] = []
     gt_stamps, gt_poses = [], []
     with open(out / "frames.jsonl", "w") as log:
         for frame in frames:
             if odometry is None:
                 initial = frame.T_world_cam if frame.T_world_cam is not None else np.eye(4)
-                odometry = StereoOdometry(cfg, calibration=frame.calibration, initial_pose=initial)
+                odometry = SlamEstimator(cfg, calibration=frame.calibration, initial_pose=initial, live=False,
+                                         map_dir=out / "map")
             r = odometry.process(frame)
             results.append(r)
             if frame.T_world_cam is not None:
@@ -59,8 +62,7 @@ def run_odometry(frames: Iterable[StereoFrame], cfg: Config, out_dir: str | Path
                                   "reset_counter": r.reset_counter, "latency_ms": r.latency_s * 1e3}) + "\n")
             if progress:
                 progress(len(results), total or len(results))
-    if odometry is not None:
-        odometry.close()
+    map_paths = odometry.close() if odometry is not None else {}
     if not results:
         raise ValueError("the sequence yielded no frame")
     posed = [r for r in results if r.posed]  # frames the odometry could not pose have no pose in the trajectory
@@ -79,6 +81,8 @@ def run_odometry(frames: Iterable[StereoFrame], cfg: Config, out_dir: str | Path
         "reinitialisations": odometry.reset_counter,
         "latency": latency_summary(results),
         "stage_ms_per_frame": {k: v * 1e3 / len(results) for k, v in odometry.stats.stage_s.items()},
+        "mapping": odometry.mapping_status(),
+        "map": map_paths,
     }
     if gt_poses:
         from offboard.evaluation.report import evaluate_trajectory, write_report
@@ -112,4 +116,8 @@ def format_summary(s: dict) -> str:
                      f"keyframes p50 {kf['p50_ms']:.0f} / p99 {kf['p99_ms']:.0f} ms; "
                      f"{lat['frames_per_s']:.1f} frames/s sustained")
     lines.append("  per frame: " + ", ".join(f"{k} {v:.1f} ms" for k, v in s["stage_ms_per_frame"].items()))
+    m = s.get("mapping")
+    if m:
+        lines.append(f"  Gaussian map: {m['processed']} mapping keyframes ({m['tracked']} tracked, {m['rejected']} "
+                     f"rejected, {m['skipped']} skipped), {m['gaussians']} Gaussians -> {s['map'].get('ply')}")
     return "\n".join(lines)

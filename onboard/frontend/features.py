@@ -39,13 +39,18 @@ class DescriptorMap:
         bilinear, zero outside."""
         import torch
 
+        with torch.no_grad():
+            return self.sample_torch(torch.from_numpy(np.asarray(points, dtype=np.float32))).numpy()
+
+    def sample_torch(self, points):
+        """:meth:`sample` in torch, differentiable w.r.t. the points (P, 2) (a float tensor) -> (P, D)."""
+        import torch
+
         from onboard.frontend.descriptor_map import sample_descriptors
 
-        xy = _to_detection_grid(np.asarray(points, dtype=np.float32), self.scale) + np.float32(self.offset)
-        xy = torch.from_numpy(xy)
+        xy = (points + 0.5) * self.scale - 0.5 + torch.tensor(self.offset, dtype=points.dtype)
         comps = [torch.from_numpy(c) for c in self.components]
-        with torch.no_grad():
-            return sample_descriptors(comps, xy, self.padded_size[1], self.padded_size[0]).numpy()
+        return sample_descriptors(comps, xy, self.padded_size[1], self.padded_size[0])
 
 
 @dataclass(frozen=True)
@@ -83,14 +88,9 @@ class Matches:
         return len(self.index0)
 
 
-def _to_detection_grid(points: np.ndarray, scale: float) -> np.ndarray:
-    """Full-resolution pixel (x, y) -> the pixel of the image resized by ``scale`` (pixel centres map to
-    pixel centres, as cv2.resize does)."""
-    return ((points + 0.5) * np.float32(scale) - 0.5).astype(np.float32)
-
-
 def _from_detection_grid(points: np.ndarray, scale: float) -> np.ndarray:
-    """Inverse of :func:`_to_detection_grid`."""
+    """The pixel of the image resized by ``scale`` -> full-resolution pixel (x, y) (pixel centres map to pixel
+    centres, as cv2.resize does)."""
     return ((points + 0.5) / np.float32(scale) - 0.5).astype(np.float32)
 
 

@@ -54,7 +54,7 @@ import threading
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Optional
+from typing import Callable, Optional
 
 import cv2
 import numpy as np
@@ -66,6 +66,7 @@ from ..geometry.se3 import inverse, rotation_angle_deg, se3_exp, se3_log, transf
 from ..io.errors import log
 from ..io.frames import StereoFrame
 from .features import REPO_MODELS, AlikedExtractor, Features, LightGlueMatcher
+from .keyframe_record import KeyframeRecord
 from .klt import KltTracker
 from .orb_matching import OrbMatcher
 from .prior_pose import PriorPose, register_depth, solve_pnp
@@ -114,6 +115,7 @@ class _Keyframe:
     features: Features  # the N keypoints that have stereo depth (what later frames are matched to)
     points: np.ndarray  # (N + M, 3) keyframe-camera points: the N keypoints', then M corners the tracker added
     uv: np.ndarray  # (N, 2) the keypoints' pixels in the keyframe image
+    record: Optional[KeyframeRecord] = None  # what the keyframe sink gets (dense keyframes, with a sink only)
 
 
 @dataclass
@@ -239,9 +241,12 @@ class StereoOdometry:
 
     def __init__(self, cfg: Config, calibration: Optional[StereoCalibration] = None,
                  stereo: Optional[StereoDepth] = None, extractor: Optional[AlikedExtractor] = None,
-                 matcher: Optional[LightGlueMatcher] = None, initial_pose: np.ndarray = np.eye(4)) -> None:
+                 matcher: Optional[LightGlueMatcher] = None, initial_pose: np.ndarray = np.eye(4),
+                 keyframe_sink: Optional[Callable[[KeyframeRecord], None]] = None) -> None:
         """calibration: the rectified rig of the frames (default: the config's ``rig``); the other parts are built
-        from the config unless given (tests and the onboard process share loaded models this way)."""
+        from the config unless given (tests and the onboard process share loaded models this way).
+        keyframe_sink: called in the frame's thread with the :class:`KeyframeRecord` of every keyframe with dense depth
+        as it becomes the current one (with ALIKED's descriptor map); it must not block."""
         calibration = calibration or cfg.rig.calibration
         self.cfg = cfg
         self.intrinsics = calibration.intrinsics
@@ -263,6 +268,7 @@ class StereoOdometry:
         self._orb_points: Optional[_OrbPoints] = None  # set while the tracker is in its ORB mode
         self.initial_pose = np.asarray(initial_pose, dtype=np.float64)
         self.reset_counter = 0
+        self.keyframe_sink = keyframe_sink
         self.stats = OdometryStats()
         self._keyframe: Optional[_Keyframe] = None
         self._track: Optional[_Track] = None
@@ -400,7 +406,7 @@ class StereoOdometry:
             reason = "weak klt"
         self._count_reason(reason)
         # a keyframe now: LightGlue + PnP against the keyframe, else the KLT pose, else GICP, else lost
-        features = self._timed("aliked", self.extractor.extract, frame.left)
+        features = self._timed("aliked", self.extractor.extract, frame.left, self.keyframe_sink is not None)
         depth = self._depth(frame)
         candidates = []  # (T_world_cam, PriorPose) in order of preference
         lg = self._lightglue_pnp(kf, features)
@@ -454,7 +460,7 @@ class StereoOdometry:
         ``lightglue`` (the tracker's pose was weak) and that is strong and agrees with the tracker's pose
         ``T_world_klt``, else at that pose.
         Returns the keyframe, ``T_world_klt`` and the frame's stamp."""
-        features = self._timed("aliked", self.extractor.extract, frame.left, scale=scale)
+        features = self._timed("aliked", self.extractor.extract, frame.left, self.keyframe_sink is not None, scale=scale)
         depth = self._depth(frame)
         T = T_world_klt
         if lightglue and len(kf.features):
@@ -464,7 +470,7 @@ class StereoOdometry:
                 T_lg = kf.T_world_cam @ lg.T_kf_cur
                 if np.linalg.norm(T_lg[:3, 3] - T_world_klt[:3, 3]) < self.cfg.odometry.max_step_m:
                     T = T_lg
-        return self._new_keyframe(gray, T, features, depth), T_world_klt, frame.stamp_ns
+        return self._new_keyframe(frame, gray, T, features, depth), T_world_klt, frame.stamp_ns
 
     def _adopt_background_keyframe(self, wait: bool) -> bool:
         """Make the keyframe built in the background the current one (once it is ready, or waiting for it), unless it
@@ -495,6 +501,7 @@ class StereoOdometry:
         self._keyframe = keyframe
         self._track = track
         self.stats.keyframes += 1
+        self._emit(keyframe)
         return True
 
     def _catch_up(self, keyframe: _Keyframe, T_world_tracked: np.ndarray, stamp_ns: int) -> _Track:
@@ -620,21 +627,34 @@ class StereoOdometry:
         return self._timed("pnp", solve_pnp, kf.points[matches.index0], features.keypoints[matches.index1],
                            self.intrinsics, self.cfg.prior_pose)
 
-    def _new_keyframe(self, gray: np.ndarray, T_world_cam: np.ndarray, features: Features,
+    def _new_keyframe(self, frame: StereoFrame, gray: np.ndarray, T_world_cam: np.ndarray, features: Features,
                       depth: np.ndarray) -> _Keyframe:
-        """A keyframe: its features with stereo depth lifted to 3D in its camera frame."""
+        """A keyframe: its features with stereo depth lifted to 3D in its camera frame (and its record, with a sink)."""
         d = _depth_at(depth, features.keypoints)
         rows = np.nonzero((d > 0) & (d < self.cfg.odometry.max_point_depth_m))[0]
         uv = features.keypoints[rows].astype(np.float64)
-        return _Keyframe(gray, T_world_cam, depth, features.select(rows), self.intrinsics.unproject(uv, d[rows]), uv)
+        points = self.intrinsics.unproject(uv, d[rows])
+        kept = features.select(rows)
+        record = None
+        if self.keyframe_sink is not None:
+            record = KeyframeRecord(frame.index, frame.stamp_ns, self.reset_counter, T_world_cam.copy(),
+                                    np.asarray(frame.left, np.uint8), depth.astype(np.float32, copy=False), kept,
+                                    points.copy())
+        return _Keyframe(gray, T_world_cam, depth, kept, points, uv, record)
+
+    def _emit(self, keyframe: _Keyframe) -> None:
+        if self.keyframe_sink is not None and keyframe.record is not None:
+            self.keyframe_sink(keyframe.record)
 
     def _make_keyframe(self, frame: StereoFrame, gray: np.ndarray, T_world_cam: np.ndarray,
                        features: Optional[Features] = None, depth: Optional[np.ndarray] = None) -> None:
-        features = features if features is not None else self._timed("aliked", self.extractor.extract, frame.left)
+        features = features if features is not None else self._timed("aliked", self.extractor.extract, frame.left,
+                                                                     self.keyframe_sink is not None)
         depth = depth if depth is not None else self._depth(frame)
-        self._keyframe = self._new_keyframe(gray, T_world_cam, features, depth)
+        self._keyframe = self._new_keyframe(frame, gray, T_world_cam, features, depth)
         self._track = _Track(gray, np.arange(len(self._keyframe.points)), self._keyframe.uv.astype(np.float32))
         self.stats.keyframes += 1
+        self._emit(self._keyframe)
 
     def _reinitialise(self, frame: StereoFrame, gray: np.ndarray, guess: np.ndarray, start: float,
                       features: Features, depth: np.ndarray) -> OdometryResult:

@@ -389,6 +389,7 @@ class OnboardProcess:
             "latency_estimator": _percentiles(list(self._compute)),
             "pose_age": {**_percentiles(ages), "max_ms": round(self._age_max_s * 1e3, 2),
                          "from": self._stamp_clock or "unknown"},
+            "mapping": getattr(self.estimator, "mapping_status", lambda: None)(),
             "zenoh_threads": zenoh_thread_policies(),
             "mavlink": {"connection": self.cfg.mavlink.connection, "sent": self.mavlink.sent,
                         "errors": self.mavlink.errors, "last_error": self.mavlink.last_error},

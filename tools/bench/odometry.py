@@ -6,7 +6,8 @@
 Prints ATE RMSE (SE(3)-aligned), the KITTI translational/rotational error and per-frame latency
 (frame in -> pose out: p50 / p99 of non-keyframes and keyframes, sustained frames/s), with
 keyframes built in line (``odometry.async_keyframes=false``), so that the figures do not depend on
-thread timing; the onboard process builds them in the background (tools.bench.runtime). Results and
+thread timing; the onboard process builds them in the background (tools.bench.runtime). The odometry alone
+(``gs.enabled=false``): the Gaussian map's figures are tools.bench.slam's. Results and
 reports go to runs/bench_odometry/<flight>/.
 
     python -m tools.bench.odometry [--frames N]   (N caps both flights, for a quick look)
@@ -35,7 +36,8 @@ def main(argv: list[str] | None = None) -> None:
     for name, (config, frames) in FLIGHTS.items():
         n = min(frames, a.frames or frames)
         # keyframes built in line (not in the background): the estimator's accuracy, free of timing effects
-        cfg = load_config(REPO / "configs" / config, [f"sim.trajectory.num_frames={n}", "odometry.async_keyframes=false"])
+        cfg = load_config(REPO / "configs" / config, [f"sim.trajectory.num_frames={n}", "odometry.async_keyframes=false",
+                                                          "gs.enabled=false"])
         sim = StereoSimulator(cfg)
         out = REPO / "runs" / "bench_odometry" / config.removesuffix(".yaml")
         # rendering is not timed: the odometry's own clock measures each frame

@@ -1,0 +1,102 @@
+"""Gaussian mapping (poses frozen): each new mapping keyframe seeds Gaussians where the map is empty or wrong, then
+Adam optimises the Gaussians over a window of keyframes, then faint and overgrown Gaussians are pruned.
+
+Loss per view, as the released code: ``color_weight * ((1 - w) L1 + w (1 - SSIM))`` on color (w = ``ssim_weight``)
++ L1 of the rendered (alpha-weighted) depth where the stereo depth is valid. Iterations alternate between the
+newest keyframe and a random other one of the window.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+import torch
+
+from ..config import MappingConfig
+from ..splat.gaussians import GaussianMap
+from ..splat.render import RenderOutput, render
+from .losses import masked_l1, ssim
+from .ops import prune
+from .seeding import seed_gaussians
+from .view import MappingView
+from .window import select_window
+
+
+@dataclass
+class MappingStep:
+    """What one keyframe did to the map: Gaussians seeded / pruned / in the map after, the window's size, the last
+    loss and CPU seconds of seeding and optimisation."""
+
+    seeded: int
+    pruned: int
+    gaussians: int
+    window: int
+    loss: float
+    seed_s: float
+    optimise_s: float
+
+
+def view_loss(out: RenderOutput, view: MappingView, cfg: MappingConfig) -> torch.Tensor:
+    """The mapping loss of one rendered view (see the module docstring)."""
+    color = (1 - cfg.ssim_weight) * (out.color - view.image).abs().mean() + \
+        cfg.ssim_weight * (1 - ssim(out.color, view.image))
+    return cfg.color_weight * color + masked_l1(out.depth, view.depth, view.valid_depth)
+
+
+class GaussianMapper:
+    """The map of one flight and the mapping keyframes it was built from."""
+
+    def __init__(self, cfg: MappingConfig, seed: int = 0, backend: str = "auto") -> None:
+        self.cfg = cfg
+        self.backend = backend
+        self.rng = np.random.default_rng(seed)
+        self.gaussians: Optional[GaussianMap] = None
+        self.views: list[MappingView] = []
+        self._seed_log_scales = torch.zeros(0)
+        self._optimizer: Optional[torch.optim.Adam] = None
+
+    def __len__(self) -> int:
+        return 0 if self.gaussians is None else len(self.gaussians)
+
+    def render(self, view: MappingView, T_world_cam: Optional[np.ndarray] = None, pose_delta=None) -> RenderOutput:
+        """The map seen from ``T_world_cam`` (default: the view's pose) with the view's camera."""
+        return render(self.gaussians, view.camera, view.T_world_cam if T_world_cam is None else T_world_cam,
+                      pose_delta=pose_delta, backend=self.backend)
+
+    def add_keyframe(self, view: MappingView) -> MappingStep:
+        """Seed from ``view`` (at its pose), optimise over its window, prune."""
+        cfg = self.cfg
+        t0 = time.perf_counter()
+        with torch.no_grad():
+            rendered = self.render(view) if len(self) else None
+        new = seed_gaussians(view, rendered, cfg)
+        if self.gaussians is None:
+            self.gaussians = new
+            self._optimizer = new.optimizer(self._learning_rates())
+        elif len(new):
+            self.gaussians.add(new, self._optimizer)
+        self._seed_log_scales = torch.cat([self._seed_log_scales, new.log_scales.detach()[:, 0]])
+        t1 = time.perf_counter()
+        window = select_window(view, self.views, cfg.window_overlap, cfg.window_random, self.rng)
+        self.views.append(view)
+        loss = float("nan")
+        if len(self):
+            for i in range(cfg.iterations):
+                target = window[0] if i % 2 == 0 or len(window) == 1 else window[1 + int(self.rng.integers(len(window) - 1))]
+                self._optimizer.zero_grad(set_to_none=True)
+                step_loss = view_loss(self.render(target), target, cfg)
+                step_loss.backward()
+                self._optimizer.step()
+                loss = float(step_loss.detach())
+            self._seed_log_scales, pruned = prune(self.gaussians, self._seed_log_scales, cfg.prune_opacity,
+                                                  cfg.prune_scale_factor, self._optimizer)
+        else:
+            pruned = 0
+        return MappingStep(len(new), pruned, len(self), len(window), loss, t1 - t0, time.perf_counter() - t1)
+
+    def _learning_rates(self) -> dict[str, float]:
+        c = self.cfg
+        return {"means": c.lr_means, "colors": c.lr_colors, "logit_opacities": c.lr_opacity, "log_scales": c.lr_scales}

@@ -1,0 +1,205 @@
+"""Tracking and mapping of the mapping keyframes, one after the other (the work of the mapping process).
+
+For each mapping keyframe (a :class:`KeyframeRecord` with its odometry pose):
+
+1. the prior: the previous mapping keyframe's tracked pose moved by the odometry's motion since it (the first
+   keyframe: its odometry pose, which fixes the map's world frame to the odometry's);
+2. the warp terms: LightGlue matches of its ALIKED keypoints to the previous mapping keyframe's, those keypoints
+   lifted with the map's depth rendered at the previous pose;
+3. tracking (``onboard.tracking.gs_tracker``) from the prior; a rejected result leaves the prior;
+4. mapping (``onboard.mapping.mapper``) at the pose kept.
+
+The correction it gives the frame-rate stream is ``T_tracked @ inv(T_odometry)`` of the keyframe: frames after it are
+chained from the corrected pose.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import torch
+
+from ..config import Config
+from ..frontend.features import Features, LightGlueMatcher
+from ..frontend.keyframe_record import KeyframeRecord
+from ..geometry.camera import PinholeIntrinsics
+from ..geometry.se3 import inverse, transform_points
+from ..io.trajectory_files import write_tum
+from ..mapping.mapper import GaussianMapper, MappingStep
+from ..mapping.view import MappingView
+from ..splat.ply import save_ply
+from ..tracking.gs_tracker import TrackingResult, WarpTerms, track
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class KeyframeOutcome:
+    """What the Gaussian SLAM made of one mapping keyframe. T_odometry: its odometry pose; T_prior: where tracking
+    started; T_world_cam: the pose kept (tracked, or the prior when tracking was rejected or skipped); skipped: the
+    keyframe could not be used (no valid depth...; ``reason`` says why); matches: LightGlue matches used by L_warp."""
+
+    index: int
+    stamp_ns: int
+    T_odometry: np.ndarray
+    T_prior: np.ndarray
+    T_world_cam: np.ndarray
+    tracked: bool
+    skipped: bool
+    reason: str
+    matches: int
+    gaussians: int
+    seeded: int
+    timings_s: dict = field(default_factory=dict)
+    tracking_iterations: int = 0
+
+    def to_json(self) -> dict:
+        return {"index": self.index, "stamp_ns": self.stamp_ns, "T_odometry": self.T_odometry.tolist(),
+                "T_prior": self.T_prior.tolist(), "T_world_cam": self.T_world_cam.tolist(), "tracked": self.tracked,
+                "skipped": self.skipped, "reason": self.reason, "matches": self.matches, "gaussians": self.gaussians,
+                "seeded": self.seeded, "timings_s": self.timings_s, "tracking_iterations": self.tracking_iterations}
+
+    @classmethod
+    def from_json(cls, d: dict) -> "KeyframeOutcome":
+        """Inverse of :meth:`to_json` (a message of the mapping process); KeyError / ValueError when malformed."""
+        poses = {k: np.array(d[k], np.float64).reshape(4, 4) for k in ("T_odometry", "T_prior", "T_world_cam")}
+        return cls(int(d["index"]), int(d["stamp_ns"]), poses["T_odometry"], poses["T_prior"], poses["T_world_cam"],
+                   bool(d["tracked"]), bool(d["skipped"]), str(d["reason"]), int(d["matches"]), int(d["gaussians"]),
+                   int(d["seeded"]), {str(k): float(v) for k, v in d["timings_s"].items()},
+                   int(d["tracking_iterations"]))
+
+    @property
+    def correction(self) -> np.ndarray:
+        """(4, 4) world-frame correction of the odometry: ``T_world_cam @ inv(T_odometry)``."""
+        return self.T_world_cam @ inverse(self.T_odometry)
+
+
+@dataclass
+class _Previous:
+    record_features: Features  # without the dense descriptor map (only the current keyframe's is read)
+    T_odometry: np.ndarray
+    T_world_cam: np.ndarray
+    view: MappingView
+
+
+class GaussianSlam:
+    """The Gaussian map of one flight and the poses of its mapping keyframes."""
+
+    def __init__(self, cfg: Config, intrinsics: PinholeIntrinsics, matcher: Optional[LightGlueMatcher],
+                 backend: str = "auto") -> None:
+        """matcher: LightGlue for the warp terms (None: no warp loss)."""
+        self.cfg = cfg
+        self.intrinsics = intrinsics
+        self.matcher = matcher
+        self.backend = backend
+        self.mapper = GaussianMapper(cfg.mapping, seed=cfg.gs.seed, backend=backend)
+        self.outcomes: list[KeyframeOutcome] = []
+        self.gaussian_counts: list[tuple[int, int]] = []  # (keyframe index, Gaussians after it)
+        self._previous: Optional[_Previous] = None
+
+    def process(self, record: KeyframeRecord) -> KeyframeOutcome:
+        """Track and map one mapping keyframe; bad input (no valid depth, NaN) gives a skipped outcome and a log line."""
+        timings: dict[str, float] = {}
+        prior = self._prior(record)
+        problem = self._check(record)
+        if problem:
+            log.warning("gaussian map: keyframe %d skipped: %s", record.index, problem)
+            return self._keep(KeyframeOutcome(record.index, record.stamp_ns, record.T_world_cam, prior, prior, False,
+                                              True, problem, 0, len(self.mapper), 0, timings))
+        view = MappingView.from_record(record, self.intrinsics, self.cfg.gs.render_scale, self.cfg.mapping.seed_max_depth_m)
+        view.T_world_cam = prior
+        result: Optional[TrackingResult] = None
+        matches = 0
+        if len(self.mapper) and self._previous is not None:
+            t = time.perf_counter()
+            warp = self._warp_terms(record, view)
+            timings["match"] = time.perf_counter() - t
+            matches = 0 if warp is None else len(warp)
+            result = track(self.mapper.gaussians, view, prior, warp, self.cfg.tracking, self.backend)
+            timings["track"] = result.seconds
+            view.T_world_cam = result.T_world_cam
+        step: MappingStep = self.mapper.add_keyframe(view)
+        timings["seed"], timings["map"] = step.seed_s, step.optimise_s
+        f = record.features
+        self._previous = _Previous(Features(f.keypoints, f.scores, f.descriptors, f.image_size), record.T_world_cam,
+                                   view.T_world_cam, view)
+        self.gaussian_counts.append((record.index, step.gaussians))
+        reason = "" if result is None else result.reason
+        if result is None:
+            reason = "first keyframe" if len(self.outcomes) == 0 else "empty map"
+        return self._keep(KeyframeOutcome(record.index, record.stamp_ns, record.T_world_cam, prior, view.T_world_cam,
+                                          result is not None and result.accepted, False, reason, matches,
+                                          step.gaussians, step.seeded, timings,
+                                          0 if result is None else result.iterations))
+
+    def _keep(self, outcome: KeyframeOutcome) -> KeyframeOutcome:
+        self.outcomes.append(outcome)
+        return outcome
+
+    def _check(self, record: KeyframeRecord) -> str:
+        depth = record.depth
+        valid = np.isfinite(depth) & (depth > 0) & (depth <= self.cfg.mapping.seed_max_depth_m)
+        if not valid.any():
+            return "no valid stereo depth"
+        if record.image.shape[:2] != (self.intrinsics.height, self.intrinsics.width):
+            return f"image {record.image.shape[1]}x{record.image.shape[0]} is not the rig's " \
+                   f"{self.intrinsics.width}x{self.intrinsics.height}"
+        return ""
+
+    def _prior(self, record: KeyframeRecord) -> np.ndarray:
+        """The previous tracked pose moved by the odometry's motion since (the odometry pose for the first)."""
+        if self._previous is None:
+            return np.asarray(record.T_world_cam, np.float64).copy()
+        p = self._previous
+        return p.T_world_cam @ inverse(p.T_odometry) @ record.T_world_cam
+
+    def _warp_terms(self, record: KeyframeRecord, view: MappingView) -> Optional[WarpTerms]:
+        """LightGlue matches to the previous mapping keyframe, its keypoints lifted with the map's rendered depth."""
+        if self.matcher is None or not self.cfg.tracking.warp_loss:
+            return None
+        prev = self._previous
+        if len(prev.record_features) == 0 or len(record.features) == 0:
+            return None
+        m = self.matcher.match(prev.record_features, record.features)
+        if len(m.index0) == 0:
+            return None
+        with torch.no_grad():
+            out = self.mapper.render(prev.view)
+        scale = view.camera.width / self.intrinsics.width
+        uv_prev = (prev.record_features.keypoints[m.index0] + 0.5) * scale - 0.5
+        u = np.clip(np.rint(uv_prev[:, 0]).astype(int), 0, view.camera.width - 1)
+        v = np.clip(np.rint(uv_prev[:, 1]).astype(int), 0, view.camera.height - 1)
+        sil = out.silhouette.numpy()[v, u]
+        depth = out.depth.numpy()[v, u] / np.maximum(sil, 1e-6)
+        keep = (sil > self.cfg.tracking.silhouette_threshold) & (depth > 0) & \
+            (depth < self.cfg.tracking.max_keypoint_depth_m)
+        if not keep.any():
+            return None
+        p_cam = view.camera.unproject(uv_prev[keep].astype(np.float64), depth[keep])
+        points = transform_points(prev.T_world_cam, p_cam)
+        uv_cur = (record.features.keypoints[m.index1[keep]] + 0.5) * scale - 0.5
+        dtype = self.mapper.gaussians.means.dtype
+        return WarpTerms(torch.as_tensor(points, dtype=dtype), torch.as_tensor(uv_cur, dtype=dtype),
+                         torch.as_tensor(prev.record_features.descriptors[m.index0[keep]], dtype=dtype),
+                         record.features.descriptor_map, scale)
+
+    # -- outputs ------------------------------------------------------------------------------
+    def save(self, out_dir) -> dict:
+        """The map as 3DGS PLY (``gaussians.ply``) and the mapping keyframes' poses (``keyframes.tum``)."""
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        paths = {}
+        if self.mapper.gaussians is not None:
+            save_ply(self.mapper.gaussians, out / "gaussians.ply")
+            paths["ply"] = str(out / "gaussians.ply")
+        kept = [o for o in self.outcomes if not o.skipped]
+        if kept:
+            write_tum(out / "keyframes.tum", np.array([o.stamp_ns for o in kept], np.int64),
+                      np.stack([o.T_world_cam for o in kept]))
+            paths["keyframes"] = str(out / "keyframes.tum")
+        return paths

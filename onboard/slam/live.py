@@ -1,0 +1,257 @@
+"""Where the Gaussian SLAM runs: in the caller's thread (:class:`InlineMapping`, offline runs: deterministic for a
+seed) or in its own OS process at lower priority (:class:`LiveMapping`, the onboard process: tracking and mapping
+never delay the frame path).
+
+The live hand-over is a ``multiprocessing`` pipe carrying bytes only, never pickles: a mapping keyframe goes as its
+:class:`KeyframeRecord` archive, an outcome comes back as JSON. Keyframes wait in a backlog of ``gs.live_backlog``;
+when it is full the oldest waiting one is dropped and counted. If the mapping process dies, the odometry goes on
+uncorrected and the status says so.
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import logging
+import multiprocessing
+import os
+import threading
+import time
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+
+from ..config import Config
+from ..frontend.features import REPO_MODELS, LightGlueMatcher
+from ..frontend.keyframe_record import KeyframeRecord
+from ..geometry.camera import StereoCalibration
+from .gaussian_slam import GaussianSlam, KeyframeOutcome
+
+log = logging.getLogger(__name__)
+
+_KEYFRAME, _SAVE, _QUIT = b"K", b"S", b"Q"
+_READY, _OUTCOME, _SAVED, _ERROR = b"R", b"O", b"D", b"E"
+
+
+class _Counts:
+    def __init__(self) -> None:
+        self.submitted = 0
+        self.processed = 0
+        self.dropped_backlog = 0
+        self.tracked = 0
+        self.rejected = 0
+        self.skipped = 0
+        self.gaussians = 0
+        self.last_ms = 0.0
+
+    def add(self, outcome: KeyframeOutcome, seconds: float) -> None:
+        self.processed += 1
+        self.tracked += outcome.tracked
+        self.skipped += outcome.skipped
+        self.rejected += not outcome.tracked and not outcome.skipped and outcome.reason not in ("first keyframe",
+                                                                                                  "empty map")
+        self.gaussians = outcome.gaussians
+        self.last_ms = seconds * 1e3
+
+    def as_dict(self) -> dict:
+        return dict(vars(self))
+
+
+class InlineMapping:
+    """Each mapping keyframe tracked and mapped in the caller's thread, at once."""
+
+    def __init__(self, cfg: Config, calibration: StereoCalibration, matcher: Optional[LightGlueMatcher]) -> None:
+        self.slam = GaussianSlam(cfg, calibration.intrinsics, matcher)
+        self.counts = _Counts()
+        self._outcomes: list[KeyframeOutcome] = []
+
+    def submit(self, record: KeyframeRecord) -> None:
+        self.counts.submitted += 1
+        t = time.perf_counter()
+        outcome = self.slam.process(record)
+        self.counts.add(outcome, time.perf_counter() - t)
+        self._outcomes.append(outcome)
+
+    def take_outcomes(self) -> list[KeyframeOutcome]:
+        out, self._outcomes = self._outcomes, []
+        return out
+
+    def status(self) -> dict:
+        return {"mode": "inline", **self.counts.as_dict()}
+
+    def degraded(self) -> list[str]:
+        return []
+
+    def close(self, save_dir: Optional[str | Path] = None) -> dict:
+        return self.slam.save(save_dir) if save_dir is not None else {}
+
+
+def _warm_up(slam: GaussianSlam) -> None:
+    """Run the renderer's kernels once (forward and backward, map and pose) so that numba has them compiled (or loaded
+    from its cache) before the first keyframe."""
+    import torch
+
+    from ..mapping.losses import ssim
+    from ..splat.gaussians import GaussianMap
+    from ..splat.render import render
+
+    cam = slam.intrinsics.scaled(0.1)
+    g = GaussianMap.create(np.array([[0.0, 0.0, 3.0]]), np.array([0.2]), np.array([[0.5, 0.5, 0.5]]), np.array([0.5]),
+                           isotropic=True)
+    delta = torch.zeros(6, requires_grad=True)
+    out = render(g, cam, np.eye(4), pose_delta=delta)
+    (out.color.sum() + out.depth.sum() + out.silhouette.sum() + ssim(out.color, out.color.detach())).backward()
+
+
+def live_config(cfg: Config) -> Config:
+    """The config the mapping process runs with: ``gs.live_mapping_iterations`` / ``gs.live_tracking_iterations`` in
+    place of ``mapping.iterations`` / ``tracking.iterations`` where set."""
+    g = cfg.gs
+    mapping = cfg.mapping if g.live_mapping_iterations is None else \
+        cfg.mapping.model_copy(update={"iterations": g.live_mapping_iterations})
+    tracking = cfg.tracking if g.live_tracking_iterations is None else \
+        cfg.tracking.model_copy(update={"iterations": g.live_tracking_iterations})
+    return cfg.model_copy(update={"mapping": mapping, "tracking": tracking})
+
+
+def _worker(conn, config_json: str) -> None:
+    """The mapping process: records in, outcomes out, until told to quit or the pipe closes."""
+    try:
+        os.nice(Config.model_validate_json(config_json).gs.live_nice)
+    except OSError:
+        pass
+    import numba
+    import torch
+
+    cfg = live_config(Config.model_validate_json(config_json))
+    threads = cfg.gs.live_threads
+    numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
+    torch.set_num_threads(threads)
+    models = REPO_MODELS if cfg.features.models_dir is None else cfg.resolve_path(cfg.features.models_dir)
+    matcher = LightGlueMatcher(cfg.features, models) if cfg.tracking.warp_loss else None
+    slam = GaussianSlam(cfg, cfg.rig.calibration.intrinsics, matcher)
+    _warm_up(slam)
+    conn.send_bytes(_READY)
+    while True:
+        try:
+            message = conn.recv_bytes()
+        except EOFError:
+            return
+        kind, body = message[:1], message[1:]
+        try:
+            if kind == _KEYFRAME:
+                outcome = slam.process(KeyframeRecord.from_bytes(body))
+                conn.send_bytes(_OUTCOME + json.dumps(outcome.to_json()).encode())
+            elif kind == _SAVE:
+                conn.send_bytes(_SAVED + json.dumps(slam.save(body.decode())).encode())
+            elif kind == _QUIT:
+                return
+        except Exception as e:  # one bad keyframe must not end the map: say so, go on
+            log.exception("mapping process: %s", e)
+            conn.send_bytes(_ERROR + f"{type(e).__name__}: {e}".encode())
+
+
+class LiveMapping:
+    """The Gaussian SLAM in a mapping process; :meth:`submit` never blocks."""
+
+    def __init__(self, cfg: Config) -> None:
+        self.cfg = cfg
+        self.counts = _Counts()
+        context = multiprocessing.get_context("spawn")
+        self._conn, child = context.Pipe()
+        self._process = context.Process(target=_worker, args=(child, cfg.model_dump_json()), name="lsg-mapping",
+                                         daemon=True)
+        self._process.start()
+        child.close()
+        if not self._conn.poll(cfg.gs.live_start_timeout_s) or self._conn.recv_bytes() != _READY:
+            self._process.kill()
+            raise RuntimeError(f"the mapping process did not start within {cfg.gs.live_start_timeout_s:g} s")
+        self._pending: collections.deque[KeyframeRecord] = collections.deque()
+        self._outcomes: list[KeyframeOutcome] = []
+        self._lock = threading.Condition()
+        self._closing = False
+        self.failed: Optional[str] = None
+        self._errors = 0
+        self._link = threading.Thread(target=self._run_link, name="mapping-link", daemon=True)
+        self._link.start()
+
+    def submit(self, record: KeyframeRecord) -> None:
+        """Hand a mapping keyframe over; when ``gs.live_backlog`` are waiting already, the oldest is dropped."""
+        with self._lock:
+            self.counts.submitted += 1
+            if len(self._pending) >= self.cfg.gs.live_backlog:
+                self._pending.popleft()
+                self.counts.dropped_backlog += 1
+            self._pending.append(record)
+            self._lock.notify()
+
+    def take_outcomes(self) -> list[KeyframeOutcome]:
+        with self._lock:
+            out, self._outcomes = self._outcomes, []
+        return out
+
+    def _run_link(self) -> None:
+        """Send the oldest waiting keyframe, wait for its outcome, repeat."""
+        while True:
+            with self._lock:
+                while not self._pending and not self._closing:
+                    self._lock.wait(0.5)
+                if not self._pending:
+                    return
+                record = self._pending.popleft()
+            t = time.perf_counter()
+            try:
+                self._conn.send_bytes(_KEYFRAME + record.to_bytes())
+                reply = self._conn.recv_bytes()
+            except (EOFError, OSError, BrokenPipeError) as e:
+                self._fail(f"the mapping process is gone ({type(e).__name__})")
+                return
+            if reply[:1] == _OUTCOME:
+                outcome = KeyframeOutcome.from_json(json.loads(reply[1:]))
+                with self._lock:
+                    self.counts.add(outcome, time.perf_counter() - t)
+                    self._outcomes.append(outcome)
+            else:
+                self._errors += 1
+                log.warning("mapping process: keyframe %d failed: %s", record.index, reply[1:].decode(errors="replace"))
+
+    def _fail(self, why: str) -> None:
+        if self.failed is None:
+            log.error("gaussian map: %s; the odometry goes on uncorrected", why)
+        self.failed = why
+        with self._lock:
+            self._pending.clear()
+
+    def status(self) -> dict:
+        with self._lock:
+            waiting = len(self._pending)
+            counts = self.counts.as_dict()
+        return {"mode": "live", **counts, "waiting": waiting, "errors": self._errors,
+                "health": "ok" if self.failed is None else f"failed: {self.failed}"}
+
+    def degraded(self) -> list[str]:
+        if self.failed is not None:
+            return [f"gaussian map off: {self.failed}"]
+        return []
+
+    def close(self, save_dir: Optional[str | Path] = None, timeout: float = 120.0) -> dict:
+        """Finish the keyframes waiting (within ``timeout``), save the map to ``save_dir`` if given, stop the process."""
+        with self._lock:
+            self._closing = True
+            self._lock.notify_all()
+        self._link.join(timeout)
+        paths: dict = {}
+        if self.failed is None and not self._link.is_alive():
+            try:
+                if save_dir is not None:
+                    self._conn.send_bytes(_SAVE + str(Path(save_dir).resolve()).encode())
+                    reply = self._conn.recv_bytes() if self._conn.poll(timeout) else b""
+                    paths = json.loads(reply[1:]) if reply[:1] == _SAVED else {}
+                self._conn.send_bytes(_QUIT)
+            except (EOFError, OSError):
+                pass
+        self._process.join(10)
+        if self._process.is_alive():
+            self._process.kill()
+        return paths

@@ -1,0 +1,94 @@
+"""The Gaussian SLAM per mapping keyframe: the prior chained from the last tracked pose, tracking correcting a drifted
+odometry pose on a known scene, bad keyframes skipped with a log line, a rejected result keeping the prior."""
+import logging
+
+import numpy as np
+import pytest
+
+from onboard.config import load_config
+from onboard.geometry.se3 import inverse
+from onboard.slam.gaussian_slam import GaussianSlam, KeyframeOutcome
+
+from .conftest import REPO
+from .gs_scene import CAMERA, pose, rendered_record, textured_scene
+
+
+def _cfg(*extra):
+    rig = [f"rig.width={CAMERA.width}", f"rig.height={CAMERA.height}", f"rig.fx={CAMERA.fx}", f"rig.fy={CAMERA.fy}",
+           f"rig.cx={CAMERA.cx}", f"rig.cy={CAMERA.cy}"]
+    return load_config(REPO / "configs" / "sim_indoor.yaml",
+                       rig + ["gs.render_scale=1.0", "mapping.iterations=40", "tracking.warp_loss=false",
+                              "tracking.iterations=150", "tracking.patience=30", *extra])
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return textured_scene()
+
+
+def test_tracking_reduces_a_drifted_odometry_error_and_the_next_prior_follows(scene):
+    slam = GaussianSlam(_cfg("mapping.iterations=200"), CAMERA, None)  # a map fitted well: see the README on bias
+    truth = [pose(0.0), pose(0.05, 0, 0.05, 0, 1, 0), pose(0.1, 0, 0.1, 0, 2, 0)]
+    drift = pose(0.02, -0.015, 0.01, 0.3, -0.3, 0.2)  # what the odometry got wrong from the second keyframe on
+    first = slam.process(rendered_record(scene, truth[0], 0))
+    assert first.reason == "first keyframe" and not first.tracked and first.gaussians > 1000
+    odometry = truth[1] @ drift
+    second = slam.process(_with_pose(rendered_record(scene, truth[1], 1), odometry))
+    assert second.tracked
+    before = np.linalg.norm((inverse(truth[1]) @ odometry)[:3, 3])
+    after = np.linalg.norm((inverse(truth[1]) @ second.T_world_cam)[:3, 3])
+    # a map fitted to one view pulls the color minimum off the truth (the README's "Gaussian map" section): the
+    # correction is partial here; on the known map (test_gs_tracker) tracking converges to under 5 mm
+    assert after < 0.9 * before, (before, after)
+    # the third keyframe's prior: the second's tracked pose moved by the odometry's motion between them
+    third = slam.process(_with_pose(rendered_record(scene, truth[2], 2), truth[2] @ drift))
+    expected = second.T_world_cam @ inverse(odometry) @ (truth[2] @ drift)
+    np.testing.assert_allclose(third.T_prior, expected, atol=1e-9)
+    np.testing.assert_allclose(second.correction @ odometry, second.T_world_cam, atol=1e-9)
+
+
+def _with_pose(record, T):
+    from dataclasses import replace
+    return replace(record, T_world_cam=T)
+
+
+@pytest.mark.parametrize("depth_value,why", [(0.0, "no valid stereo depth"), (np.nan, "no valid stereo depth")])
+def test_a_keyframe_without_usable_depth_is_skipped_with_a_log_line(scene, caplog, depth_value, why):
+    slam = GaussianSlam(_cfg(), CAMERA, None)
+    record = rendered_record(scene, pose(), 0)
+    bad = _with_pose(record, record.T_world_cam)
+    bad.depth[:] = depth_value
+    with caplog.at_level(logging.WARNING):
+        outcome = slam.process(bad)
+    assert outcome.skipped and outcome.reason == why and not outcome.tracked and outcome.gaussians == 0
+    assert f"keyframe 0 skipped: {why}" in caplog.text
+    np.testing.assert_array_equal(outcome.T_world_cam, record.T_world_cam)
+    # the map starts with the next good keyframe
+    good = slam.process(rendered_record(scene, pose(0.02), 1))
+    assert not good.skipped and good.gaussians > 1000
+
+
+def test_partly_nan_depth_is_mapped_where_valid(scene):
+    slam = GaussianSlam(_cfg(), CAMERA, None)
+    record = rendered_record(scene, pose(), 0)
+    record.depth[:, : CAMERA.width // 2] = np.nan
+    outcome = slam.process(record)
+    assert not outcome.skipped and outcome.gaussians > 500
+    assert np.isfinite(slam.mapper.gaussians.means.detach().numpy()).all()
+
+
+def test_a_rejected_tracking_result_leaves_the_prior(scene):
+    slam = GaussianSlam(_cfg("tracking.max_jump_m=0.002"), CAMERA, None)
+    slam.process(rendered_record(scene, pose(), 0))
+    odometry = pose(0.05) @ pose(0.03, 0, 0, 0, 1, 0)  # 3 cm off: fixing it is a 'jump' beyond 2 mm
+    outcome = slam.process(_with_pose(rendered_record(scene, pose(0.05), 1), odometry))
+    assert not outcome.tracked and outcome.reason == "jump"
+    np.testing.assert_array_equal(outcome.T_world_cam, outcome.T_prior)
+    np.testing.assert_allclose(outcome.T_prior, odometry, atol=1e-12)
+
+
+def test_an_outcome_survives_its_json():
+    o = KeyframeOutcome(3, 99, np.eye(4), pose(0.1), pose(0.2), True, False, "", 12, 100, 5, {"track": 0.5}, 7)
+    back = KeyframeOutcome.from_json(o.to_json())
+    np.testing.assert_array_equal(back.T_world_cam, o.T_world_cam)
+    assert (back.index, back.tracked, back.matches, back.timings_s) == (3, True, 12, {"track": 0.5})

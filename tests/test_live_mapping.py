@@ -1,0 +1,63 @@
+"""The live hand-over: mapping keyframes to a mapping process and outcomes back (two real OS processes over a
+pipe carrying bytes), the backlog bound dropping and counting, the map saved at the end."""
+import time
+
+import numpy as np
+import pytest
+
+from onboard.slam.live import LiveMapping
+from onboard.splat import load_ply
+
+from .gs_scene import pose, rendered_record, textured_scene
+from .test_gaussian_slam import _cfg
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return textured_scene()
+
+
+def _wait_for(mapping, n, timeout=120.0):
+    got, t0 = [], time.monotonic()
+    while len(got) < n and time.monotonic() - t0 < timeout:
+        got += mapping.take_outcomes()
+        time.sleep(0.05)
+    return got
+
+
+def test_keyframes_reach_the_mapping_process_and_corrections_come_back(scene, tmp_path):
+    mapping = LiveMapping(_cfg("gs.live_backlog=3"))
+    try:
+        truth = [pose(0.02 * i) for i in range(3)]
+        records = [rendered_record(scene, T, i) for i, T in enumerate(truth)]
+        t = time.perf_counter()
+        for r in records:
+            mapping.submit(r)
+        assert time.perf_counter() - t < 0.5  # handing over never waits for the mapping
+        outcomes = _wait_for(mapping, 3)
+        assert [o.index for o in outcomes] == [0, 1, 2]
+        assert outcomes[0].reason == "first keyframe" and all(o.tracked for o in outcomes[1:])
+        for o, T in zip(outcomes, truth):  # the poses handed over come back with their corrections
+            np.testing.assert_allclose(o.T_odometry, T, atol=1e-12)
+            np.testing.assert_allclose(o.correction @ o.T_odometry, o.T_world_cam, atol=1e-9)
+        status = mapping.status()
+        assert status["processed"] == 3 and status["dropped_backlog"] == 0 and status["health"] == "ok"
+    finally:
+        paths = mapping.close(tmp_path / "map")
+    assert len(load_ply(paths["ply"])) == outcomes[-1].gaussians
+    assert len((tmp_path / "map" / "keyframes.tum").read_text().splitlines()) == 3
+
+
+def test_a_full_backlog_drops_the_oldest_and_counts_it(scene):
+    mapping = LiveMapping(_cfg("gs.live_backlog=1", "mapping.iterations=30"))
+    try:
+        records = [rendered_record(scene, pose(0.01 * i), i) for i in range(6)]
+        for r in records:  # far faster than the process maps: one in work, one waiting, the rest dropped
+            mapping.submit(r)
+        status = mapping.status()
+        assert status["submitted"] == 6 and status["dropped_backlog"] >= 3 and status["waiting"] <= 1
+        outcomes = _wait_for(mapping, 6 - status["dropped_backlog"])
+        assert len(outcomes) == 6 - status["dropped_backlog"]
+        assert outcomes[-1].index == 5  # the newest always gets through
+    finally:
+        mapping.close()
