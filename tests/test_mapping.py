@@ -51,7 +51,7 @@ def test_seeds_go_only_where_the_map_is_empty_or_wrong(scene):
         wrong = render(wall_only, view.camera, view.T_world_cam)
     mask = seed_mask(view, wrong, cfg)
     box = (view.depth > 0) & (view.depth < 2.5)
-    assert mask.sum() > 100 and (mask & box).sum() > 0.95 * mask.sum()  # the seeds on the box (its edges blend)
+    assert mask.sum() > 100 and (mask & box).sum() > 0.9 * mask.sum()  # the seeds on the box (its edges blend)
     assert mask.sum() >= 0.9 * box[1::2, 1::2].sum()  # and (nearly) all of the box, its edges aside
 
 

@@ -406,7 +406,8 @@ class StereoOdometry:
             reason = "weak klt"
         self._count_reason(reason)
         # a keyframe now: LightGlue + PnP against the keyframe, else the KLT pose, else GICP, else lost
-        features = self._timed("aliked", self.extractor.extract, frame.left, self.keyframe_sink is not None)
+        features = self._timed("aliked", self.extractor.extract, frame.left,
+                               with_descriptor_map=self.keyframe_sink is not None)
         depth = self._depth(frame)
         candidates = []  # (T_world_cam, PriorPose) in order of preference
         lg = self._lightglue_pnp(kf, features)
@@ -460,7 +461,8 @@ class StereoOdometry:
         ``lightglue`` (the tracker's pose was weak) and that is strong and agrees with the tracker's pose
         ``T_world_klt``, else at that pose.
         Returns the keyframe, ``T_world_klt`` and the frame's stamp."""
-        features = self._timed("aliked", self.extractor.extract, frame.left, self.keyframe_sink is not None, scale=scale)
+        features = self._timed("aliked", self.extractor.extract, frame.left,
+                               with_descriptor_map=self.keyframe_sink is not None, scale=scale)
         depth = self._depth(frame)
         T = T_world_klt
         if lightglue and len(kf.features):
@@ -649,7 +651,7 @@ class StereoOdometry:
     def _make_keyframe(self, frame: StereoFrame, gray: np.ndarray, T_world_cam: np.ndarray,
                        features: Optional[Features] = None, depth: Optional[np.ndarray] = None) -> None:
         features = features if features is not None else self._timed("aliked", self.extractor.extract, frame.left,
-                                                                     self.keyframe_sink is not None)
+                                                                     with_descriptor_map=self.keyframe_sink is not None)
         depth = depth if depth is not None else self._depth(frame)
         self._keyframe = self._new_keyframe(frame, gray, T_world_cam, features, depth)
         self._track = _Track(gray, np.arange(len(self._keyframe.points)), self._keyframe.uv.astype(np.float32))

@@ -11,7 +11,8 @@ Printed per row, the worst of its runs: poses received (share of frames publishe
 gap between two poses at the receiver and the count of gaps over 300 ms (ArduPilot marks external
 navigation unhealthy after 300 ms), ATE RMSE (SE(3)-aligned) or the KITTI drift, re-initialisations,
 pose age when sent (image -> ODOMETRY out) p50 / p99 / max, poses withheld as stale, the frame-rate
-tracker's cost per frame (p50) and the keyframe rate.
+tracker's cost per frame (p50), the keyframe rate and the share of mapping keyframes the mapping process kept up
+with (``gs.enabled=false``: the map off).
 
     python -m tools.bench.load [--runs 3] [--rows indoor-0,indoor-1,indoor-2,urban-0,urban-1] [key.sub=value ...]
 """
@@ -83,7 +84,14 @@ def _row(runs: list[dict], flight: str) -> dict:
             "age": (max(r["pose_age_ms"]["p50"] for r in runs), max(r["pose_age_ms"]["p99"] for r in runs),
                     max(r["pose_age_ms"]["max"] for r in runs)),
             "withheld": max(r["withheld_stale"] for r in runs), "tracker_ms": max(r["tracker_ms_p50"] for r in runs),
-            "keyframes_per_s": max(r["keyframes_per_s"] for r in runs)}
+            "keyframes_per_s": max(r["keyframes_per_s"] for r in runs),
+            "mapped_pct": min((_mapped_pct(r) for r in runs), default=None) if runs[0].get("mapping") else None}
+
+
+def _mapped_pct(s: dict) -> float:
+    """Share of the mapping keyframes the mapping process tracked and mapped (not dropped from its backlog)."""
+    m = s["mapping"]
+    return 100.0 * m["processed"] / m["submitted"] if m["submitted"] else 0.0
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -106,18 +114,22 @@ def main(argv: list[str] | None = None) -> None:
             print(f"{name} run {i + 1}: {s['odometry_received']}/{s['frames_published']} poses, longest gap "
                   f"{s['longest_gap_ms']:.0f} ms, {s['gaps_over_300ms']} gaps > 300 ms, {acc}, resets {s['resets']}, "
                   f"age p99 {s['pose_age_ms']['p99']:.0f} ms, withheld {s['withheld_stale']}, dropped "
-                  f"{s['frames_dropped']}, degraded statuses {s['degraded_statuses']}", flush=True)
+                  f"{s['frames_dropped']}, degraded statuses {s['degraded_statuses']}"
+                  + (f", mapped {s['mapping']['processed']}/{s['mapping']['submitted']} mapping keyframes"
+                     if s.get("mapping") else ", map off"), flush=True)
         rows.append((name, flight, int(competitors), _row(runs, flight)))
         (REPO / "runs" / "bench_load" / f"{name}.json").write_text(json.dumps(runs, indent=2) + "\n")
     print(f"\nworst of {a.runs} runs per row\n")
     print("| flight | other programs | poses received | longest gap | gaps > 300 ms | ATE / drift | resets | "
-          "pose age p50 / p99 / max | withheld stale | tracker per frame | keyframes/s |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+          "pose age p50 / p99 / max | withheld stale | tracker per frame | keyframes/s | mapping keyframes mapped |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for name, flight, competitors, r in rows:
         acc = f"{r['accuracy']:.3f} m" if flight == "indoor" else f"{r['accuracy']:.2f} %"
+        mapped = "map off" if r["mapped_pct"] is None else f"{r['mapped_pct']:.0f} %"
         print(f"| {flight} | {competitors} | {r['received_pct']:.1f} % | {r['longest_gap_ms']:.0f} ms | "
               f"{r['gaps_over_300ms']} | {acc} | {r['resets']} | {r['age'][0]:.0f} / {r['age'][1]:.0f} / "
-              f"{r['age'][2]:.0f} ms | {r['withheld']} | {r['tracker_ms']:.1f} ms | {r['keyframes_per_s']:.1f} |")
+              f"{r['age'][2]:.0f} ms | {r['withheld']} | {r['tracker_ms']:.1f} ms | {r['keyframes_per_s']:.1f} | "
+              f"{mapped} |")
 
 
 if __name__ == "__main__":
