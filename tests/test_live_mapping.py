@@ -61,3 +61,21 @@ def test_a_full_backlog_drops_the_oldest_and_counts_it(scene):
         assert outcomes[-1].index == 5  # the newest always gets through
     finally:
         mapping.close()
+
+
+def test_a_dead_mapping_process_is_reported_and_submitting_goes_on(scene):
+    mapping = LiveMapping(_cfg())
+    try:
+        mapping._process.kill()
+        mapping._process.join(10)
+        record = rendered_record(scene, pose(), 0)
+        for _ in range(3):
+            mapping.submit(record)  # never raises, never blocks
+        t0 = time.monotonic()
+        while mapping.failed is None and time.monotonic() - t0 < 10:
+            time.sleep(0.05)
+        assert mapping.status()["health"].startswith("failed: the mapping process is gone")
+        assert mapping.degraded() and "gaussian map off" in mapping.degraded()[0]
+        mapping.submit(record)
+    finally:
+        mapping.close()

@@ -164,9 +164,15 @@ class LiveMapping:
                                          daemon=True)
         self._process.start()
         child.close()
-        if not self._conn.poll(cfg.gs.live_start_timeout_s) or self._conn.recv_bytes() != _READY:
+        try:
+            ready = self._conn.poll(cfg.gs.live_start_timeout_s) and self._conn.recv_bytes() == _READY
+        except (EOFError, OSError):
+            ready = False
+        if not ready:
             self._process.kill()
-            raise RuntimeError(f"the mapping process did not start within {cfg.gs.live_start_timeout_s:g} s")
+            self._process.join(5)
+            raise RuntimeError(f"the mapping process did not start within {cfg.gs.live_start_timeout_s:g} s (exit code "
+                               f"{self._process.exitcode}; its error is above); gs.enabled=false runs without the map")
         self._pending: collections.deque[KeyframeRecord] = collections.deque()
         self._outcomes: list[KeyframeOutcome] = []
         self._lock = threading.Condition()
