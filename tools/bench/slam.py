@@ -6,7 +6,7 @@
 One odometry run per flight (keyframes in line, ``odometry.async_keyframes=false``) feeds the Gaussian SLAM in line
 (``gs.live=false``: deterministic for ``gs.seed``), so that "odometry alone" and "with the map" see the same
 odometry. The tracking ablation (prior only / + render / + warp / + both, as the paper's table) runs three Gaussian
-SLAMs side by side over the first ``--ablation-frames`` of each flight.
+SLAMs side by side over the first ``--ablation-frames`` of each flight (default: 150 urban, 200 indoor).
 
 Prints: ATE RMSE (SE(3)-aligned) of the mapping keyframes (odometry vs GS-tracked) and of every frame's pose (the
 MAVLink stream, with and without the correction); the ablation; PSNR / SSIM of held-out frames (every 7th frame but every
@@ -41,7 +41,7 @@ from onboard.tracking.gs_tracker import track
 from tools.sim.simulator import StereoSimulator
 
 REPO = Path(__file__).resolve().parents[2]
-FLIGHTS = {"urban": ("sim_urban.yaml", 1000, 250), "indoor": ("sim_indoor.yaml", 1660, 400)}
+FLIGHTS = {"urban": ("sim_urban.yaml", 1000, 150), "indoor": ("sim_indoor.yaml", 1660, 200)}
 VARIANTS = {"render + warp": [], "render only": ["tracking.warp_loss=false"], "warp only": ["tracking.render_loss=false"]}
 HELD_OUT_EVERY, HELD_OUT_MAX = 7, 30  # frames 7, 14, 21, 28, 42, ... (not keyframes), at most 30
 
