@@ -74,6 +74,11 @@ class KeyframeOutcome:
                    int(d["tracking_iterations"]))
 
     @property
+    def rejected(self) -> bool:
+        """Tracking ran and its result was rejected (the prior stands)."""
+        return not self.tracked and not self.skipped and self.reason not in ("first keyframe", "empty map")
+
+    @property
     def correction(self) -> np.ndarray:
         """(4, 4) world-frame correction of the odometry: ``T_world_cam @ inv(T_odometry)``."""
         return self.T_world_cam @ inverse(self.T_odometry)

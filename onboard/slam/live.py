@@ -49,8 +49,7 @@ class _Counts:
         self.processed += 1
         self.tracked += outcome.tracked
         self.skipped += outcome.skipped
-        self.rejected += not outcome.tracked and not outcome.skipped and outcome.reason not in ("first keyframe",
-                                                                                                  "empty map")
+        self.rejected += outcome.rejected
         self.gaussians = outcome.gaussians
         self.last_ms = seconds * 1e3
 

@@ -98,9 +98,8 @@ def track(gaussians: GaussianMap, view: MappingView, T_start: np.ndarray, warp: 
     T0 = torch.as_tensor(T_start, dtype=dtype)
     use_render = cfg.render_loss and len(gaussians) > 0
     use_warp = cfg.warp_loss and warp is not None and len(warp) > 0
-    frozen = gaussians.select(torch.ones(len(gaussians), dtype=torch.bool))  # detached: no gradient to the map
-    for p in frozen.parameters().values():
-        p.requires_grad_(False)
+    # the map's tensors without their autograd history (shared, not copied): no gradient work for the map
+    frozen = GaussianMap(*(p.detach() for p in gaussians.parameters().values()), gaussians.keyframe_ids)
     rho = torch.zeros(3, dtype=dtype, requires_grad=True)
     phi = torch.zeros(3, dtype=dtype, requires_grad=True)
     optimizer = torch.optim.Adam([{"params": [rho], "lr": cfg.lr_translation}, {"params": [phi], "lr": cfg.lr_rotation}])

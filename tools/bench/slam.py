@@ -124,8 +124,7 @@ def summarise(name, variants, odo_frames, held_out, gt, out: Path, ablation_fram
     kf_stamps = [o.stamp_ns for o in outcomes]
     s = {"flight": name, "frames": len(gt[0]), "mapping_keyframes": len(outcomes),
          "tracked": sum(o.tracked for o in outcomes),
-         "rejected": sum(not o.tracked and not o.skipped and o.reason not in ("first keyframe", "empty map")
-                         for o in outcomes),
+         "rejected": sum(o.rejected for o in outcomes),
          "reject_reasons": sorted({o.reason for o in outcomes if not o.tracked}),
          "ate_keyframes_odometry_m": _ate(kf_stamps, [o.T_odometry for o in outcomes], gt),
          "ate_keyframes_gs_m": _ate(kf_stamps, [o.T_world_cam for o in outcomes], gt),
