@@ -21,5 +21,7 @@ stereo:
   num_disparities: 64
 tracking:
   frame_interval: 5
+# A submap's memory grows with its mapping keyframes (~1.2 MB each at render_scale 0.5): indoors they come every
+# 0.3 m, so 30 m holds ~100 of them; the paper found no effect of the length on accuracy.
 submap:
-  length_m: 100.0
+  length_m: 30.0

@@ -23,6 +23,7 @@ stereo:
   num_disparities: 128
 tracking:
   frame_interval: 2
+# Submaps of 150 m: ~50 mapping keyframes at 3 m (the paper: 100-200 m, no effect on accuracy).
 submap:
   length_m: 150.0
 # Driving at 10 Hz: the near road moves tens of pixels per frame and KLT keeps only the farther

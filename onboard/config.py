@@ -241,7 +241,26 @@ class GaussianMapConfig(_Section):
 
 
 class SubmapConfig(_Section):
-    length_m: float = Field(default=150.0, gt=0, description="trajectory length that closes a submap")
+    """Continuous submaps of the Gaussian map (the paper's): only the active one is kept in memory."""
+
+    length_m: float = Field(default=150.0, gt=0, description="trajectory length that closes a submap (its memory "
+                            "grows with the mapping keyframes in it)")
+
+
+class StoreConfig(_Section):
+    """The flight folder the closed submaps are written to, its disk budget, and their upload to the ground."""
+
+    keyframe_images: bool = Field(default=True, description="keep each mapping keyframe's left image (for the "
+                                  "offboard structure refinement)")
+    image_format: Literal["png", "jpg"] = "png"
+    jpeg_quality: int = Field(default=90, ge=1, le=100)
+    max_disk_mb: float = Field(default=4096.0, gt=0, description="disk budget of the flight folder: then acknowledged "
+                               "submaps are removed (oldest first), then images are dropped, then submaps")
+    upload: bool = Field(default=True, description="announce closed submaps on Zenoh and serve their files")
+    upload_max_mbps: float = Field(default=8.0, ge=0, description="upload bandwidth cap, megabits/s (0: none)")
+    upload_chunk_kb: int = Field(default=256, ge=4, le=16384, description="file chunk per Zenoh query reply")
+    upload_linger_s: float = Field(default=30.0, ge=0, description="at the end of the flight, when a ground station "
+                                   "has been fetching, wait up to this long for it to acknowledge every submap")
 
 
 class LoopConfig(_Section):
@@ -369,6 +388,7 @@ class Config(_Section):
     mapping: MappingConfig = MappingConfig()
     gs: GaussianMapConfig = GaussianMapConfig()
     submap: SubmapConfig = SubmapConfig()
+    store: StoreConfig = StoreConfig()
     loop: LoopConfig = LoopConfig()
     zenoh: ZenohConfig = ZenohConfig()
     mavlink: MavlinkConfig = MavlinkConfig()

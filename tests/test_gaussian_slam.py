@@ -92,3 +92,27 @@ def test_an_outcome_survives_its_json():
     back = KeyframeOutcome.from_json(o.to_json())
     np.testing.assert_array_equal(back.T_world_cam, o.T_world_cam)
     assert (back.index, back.tracked, back.matches, back.timings_s) == (3, True, 12, {"track": 0.5})
+
+
+def test_submaps_close_at_their_length_and_share_the_boundary_keyframe(scene):
+    closed = []
+    slam = GaussianSlam(_cfg("submap.length_m=0.06", "mapping.iterations=5", "tracking.iterations=5"), CAMERA, None,
+                        on_submap=closed.append, first_submap_id=7)
+    outcomes = [slam.process(rendered_record(scene, pose(0.04 * i), i)) for i in range(4)]
+    # after keyframe 2 the submap holds ~0.08 m > 0.06 m: closed with 0, 1, 2; the next one starts at 2
+    assert [o.closed_submap for o in outcomes] == [False, False, True, False]
+    assert [o.submap_id for o in outcomes] == [7, 7, 7, 8]
+    assert len(closed) == 1 and closed[0].submap_id == 7 and closed[0].keyframes.ids.tolist() == [0, 1, 2]
+    assert len(slam.mapper.views) == 2  # only the active submap (keyframes 2, 3) is kept in memory
+    last = slam.finish()
+    assert last.submap_id == 8 and last.keyframes.ids.tolist() == [2, 3]
+    np.testing.assert_array_equal(last.keyframes.T_world_cam[0], closed[0].keyframes.T_world_cam[-1])
+    np.testing.assert_allclose(last.length_m, 0.04, atol=0.01)
+    # every Gaussian keeps the keyframe that created it: the boundary keyframe seeds the new submap afresh
+    assert set(last.gaussians.keyframe_ids.tolist()) <= {2, 3} and 2 in set(last.gaussians.keyframe_ids.tolist())
+    assert set(closed[0].gaussians.keyframe_ids.tolist()) <= {0, 1, 2}
+    assert sorted(last.images) == [2, 3] and last.images[2] == closed[0].images[2]
+    # the odometry's edge from the previous mapping keyframe, with its quality
+    edge = last.keyframes.edge_T[1]
+    np.testing.assert_allclose(edge[:3, 3], [0.04, 0, 0], atol=1e-9)
+    assert closed[0].keyframes.edge_quality.tolist() == [0.0, 1.0, 1.0]

@@ -1,12 +1,14 @@
 """The live hand-over: mapping keyframes to a mapping process and outcomes back (two real OS processes over a
-pipe carrying bytes), the backlog bound dropping and counting, the map saved at the end."""
+pipe carrying bytes), the backlog bound dropping and counting, the last submap written to the flight folder at the
+end."""
 import time
 
 import numpy as np
 import pytest
 
 from onboard.slam.live import LiveMapping
-from onboard.splat import load_ply
+from onboard.submap.format import read_flight, validate_flight
+from onboard.submap.store import open_flight
 
 from .gs_scene import pose, rendered_record, textured_scene
 from .test_gaussian_slam import _cfg
@@ -26,7 +28,9 @@ def _wait_for(mapping, n, timeout=120.0):
 
 
 def test_keyframes_reach_the_mapping_process_and_corrections_come_back(scene, tmp_path):
-    mapping = LiveMapping(_cfg("gs.live_backlog=3"))
+    cfg = _cfg("gs.live_backlog=3")
+    open_flight(tmp_path / "flight", cfg)
+    mapping = LiveMapping(cfg, tmp_path / "flight")
     try:
         truth = [pose(0.02 * i) for i in range(3)]
         records = [rendered_record(scene, T, i) for i, T in enumerate(truth)]
@@ -43,9 +47,11 @@ def test_keyframes_reach_the_mapping_process_and_corrections_come_back(scene, tm
         status = mapping.status()
         assert status["processed"] == 3 and status["dropped_backlog"] == 0 and status["health"] == "ok"
     finally:
-        paths = mapping.close(tmp_path / "map")
-    assert len(load_ply(paths["ply"])) == outcomes[-1].gaussians
-    assert len((tmp_path / "map" / "keyframes.tum").read_text().splitlines()) == 3
+        store = mapping.close()
+    assert store["written"] == 1 and read_flight(tmp_path / "flight")["complete"]
+    (submap,) = validate_flight(tmp_path / "flight")  # written by the mapping process
+    assert len(submap.gaussians) == outcomes[-1].gaussians and submap.keyframes.ids.tolist() == [0, 1, 2]
+    np.testing.assert_allclose(submap.keyframes.T_world_cam, [o.T_world_cam for o in outcomes], atol=1e-12)
 
 
 def test_a_full_backlog_drops_the_oldest_and_counts_it(scene):

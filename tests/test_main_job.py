@@ -29,6 +29,10 @@ def test_main_job_runs_end_to_end_and_reports(tmp_path, capsys):
     # SIGTERM closed the onboard flight log properly
     assert (out / "onboard.mcap").is_file() and not (out / "onboard.mcap.partial").exists()
     assert (out / "report" / "report.md").is_file()
+    # the onboard process left a complete flight folder, every submap valid, and the summary lists them
+    flight = summary["flight"]
+    assert flight["complete"] and len(flight["submaps"]) >= 1 and flight["submaps"][0]["gaussians"] > 0
+    assert "| flight folder |" in printed and "all valid" in printed
     # a second run reuses the rendered flight
     assert main(["main", "--config", str(REPO / "configs" / "sim_indoor.yaml"), "--out", str(out), *SMALL]) == 0
     assert "reused" in capsys.readouterr().out

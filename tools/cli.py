@@ -1,4 +1,4 @@
-"""``lsg``: the project's command line (simulate, convert, replay, evaluate, odometry, main)."""
+"""``lsg``: the project's command line (simulate, convert, replay, evaluate, odometry, onboard, offboard, main)."""
 from __future__ import annotations
 
 import argparse
@@ -140,7 +140,13 @@ def _cmd_onboard(a) -> int:
         signal.signal(sig, lambda *_: stop.set())
     if cfg.gs.enabled:
         print("onboard: starting the mapping process", flush=True)
-    process = OnboardProcess(cfg, SlamEstimator(cfg, map_dir=a.map_out), log_path=a.log).start()
+    estimator = SlamEstimator(cfg, flight_dir=a.flight_dir)
+    if estimator.flight is not None:
+        f = estimator.flight
+        print(f"onboard: flight {f.flight_id} in {a.flight_dir}: " + (
+            f"resumed with submap {f.first_submap} (new odometry origin; reset_counter from {f.reset_offset})"
+            if f.resumed else "new"), flush=True)
+    process = OnboardProcess(cfg, estimator, log_path=a.log, flight_dir=estimator.flight_dir).start()
     print(f"onboard: listening on {cfg.zenoh.prefix}/camera/stereo (zenoh {cfg.zenoh.mode}, listen {cfg.zenoh.listen}, "
           f"connect {cfg.zenoh.connect}); MAVLink to {cfg.mavlink.connection}; log {a.log}", flush=True)
     print("onboard: ready", flush=True)
@@ -149,7 +155,8 @@ def _cmd_onboard(a) -> int:
         f = st["frames"]
         m = st.get("mapping")
         mapping = "" if m is None else (f"; map: {m['processed']} of {m['submitted']} mapping keyframes, "
-                                        f"{m['dropped_backlog']} dropped, {m['gaussians']} Gaussians")
+                                        f"{m['dropped_backlog']} dropped, {m['gaussians']} Gaussians in submap "
+                                        f"{m['submap']}")
         print(f"onboard: {st['tracking']}; frames received {f['received']}, processed {f['processed']}, dropped "
               f"{f['dropped_queue']}, skipped {sum(f[k] for k in OnboardProcess.SKIP_KINDS)}; latency p50 "
               f"{st['latency_receive_to_mavlink']['p50_ms']} ms{mapping}", flush=True)
@@ -158,6 +165,45 @@ def _cmd_onboard(a) -> int:
     if process.failed.is_set():
         print(f"onboard: {final['health']}; exiting with 3 for the supervisor to restart the process", flush=True)
         return 3
+    return 0
+
+
+def _cmd_offboard_receive(a) -> int:
+    """Fetch a flight's submaps from the drone over Zenoh until the flight is complete (or Ctrl-C)."""
+    from offboard.receive import FlightReceiver
+    from onboard.config import ZenohConfig
+    from onboard.runtime.transport import open_session
+
+    session = open_session(ZenohConfig(prefix=a.prefix, mode=a.mode, connect=a.connect, listen=a.listen))
+    receiver = FlightReceiver(session, a.prefix, a.out, a.chunk_kb, a.timeout,
+                              progress=lambda m: print(f"receive: {m}", flush=True))
+    t0 = time.perf_counter()
+    try:
+        done = receiver.run(until_complete=not a.forever, retry_s=a.retry, give_up_s=a.give_up)
+    finally:
+        session.close()
+    el = time.perf_counter() - t0
+    print(f"receive: {'flight complete' if done else 'gave up'}: {receiver.bytes_received / 1e6:.1f} MB in {el:.0f} s "
+          f"-> {a.out}", flush=True)
+    return 0 if done else 1
+
+
+def _cmd_offboard_check(a) -> int:
+    """Validate a flight folder (received or copied by hand) and list its submaps."""
+    from onboard.submap.format import read_flight, validate_flight
+
+    flight = read_flight(a.flight_dir)
+    submaps = validate_flight(a.flight_dir, with_images=True)
+    print(f"flight {flight['flight_id']} ({flight['created_utc']}, rig {flight['rig'].get('name')}): "
+          f"{len(submaps)} submaps on disk, {'complete' if flight.get('complete') else 'not complete'}, "
+          f"{len(flight['segments'])} segment(s)")
+    print("| submap | keyframes | Gaussians | images | length | time span |")
+    print("|---|---|---|---|---|---|")
+    for m in submaps:
+        span = (m.keyframes.stamps_ns.max() - m.keyframes.stamps_ns.min()) / 1e9 if len(m.keyframes) else 0.0
+        print(f"| {m.submap_id} | {len(m.keyframes)} | {len(m.gaussians)} | {len(m.images)} | {m.length_m:.1f} m | "
+              f"{span:.1f} s |")
+    print("every file matches its manifest")
     return 0
 
 
@@ -243,10 +289,31 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--connect", action="append", default=[], help="Zenoh endpoint to connect to")
     b.add_argument("--mavlink", help="pymavlink connection (default: the config's mavlink.connection)")
     b.add_argument("--log", help="flight log (.mcap) of what the process publishes")
-    b.add_argument("--map-out", help="folder the Gaussian map (gaussians.ply, keyframes.tum) is saved to at the end")
+    b.add_argument("--flight-dir", help="flight folder the closed submaps are written to (and uploaded from); one that "
+                                        "holds a flight already is resumed (a new segment)")
     b.add_argument("--print-every", type=float, default=5.0, help="seconds between status lines")
     b.add_argument("overrides", nargs="*", metavar="key.sub=value")
     b.set_defaults(func=_cmd_onboard)
+
+    g = sub.add_parser("offboard", help="ground station: receive and check flight folders")
+    gsub = g.add_subparsers(dest="offboard_command", required=True)
+    gr = gsub.add_parser("receive", help="fetch the drone's closed submaps over Zenoh into a flight folder "
+                                         "(resumes where it stopped)")
+    gr.add_argument("--connect", action="append", default=[], help="Zenoh endpoint of the drone, e.g. "
+                                                                    "tcp/192.168.1.10:7447")
+    gr.add_argument("--listen", action="append", default=[])
+    gr.add_argument("--mode", default="peer", choices=("peer", "client"))
+    gr.add_argument("--prefix", default="drone", help="the vehicle's key prefix (zenoh.prefix)")
+    gr.add_argument("--out", required=True, help="flight folder to receive into")
+    gr.add_argument("--chunk-kb", type=int, default=256)
+    gr.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for each answer")
+    gr.add_argument("--retry", type=float, default=2.0, help="seconds between tries while the link is down")
+    gr.add_argument("--give-up", type=float, help="exit 1 after this many seconds without an answer")
+    gr.add_argument("--forever", action="store_true", help="keep receiving after the flight is complete")
+    gr.set_defaults(func=_cmd_offboard_receive)
+    gc = gsub.add_parser("check", help="validate a flight folder (every checksum, count and shape) and list it")
+    gc.add_argument("flight_dir")
+    gc.set_defaults(func=_cmd_offboard_check)
 
     m = sub.add_parser("main", help="the main job (see README)")
     m.add_argument("--config", default=str(DEFAULT_SIM_CONFIG))

@@ -14,6 +14,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -64,10 +65,10 @@ class OnboardSubprocess:
     """``lsg onboard`` as a child process, its output relayed with a prefix."""
 
     def __init__(self, config: str, overrides: list[str], log: Path, mavlink: str,
-                 endpoint: str = ZENOH_ENDPOINT, map_dir: Optional[Path] = None) -> None:
+                 endpoint: str = ZENOH_ENDPOINT, flight_dir: Optional[Path] = None) -> None:
         cmd = [sys.executable, "-m", "tools.cli", "onboard", "--config", config, "--listen", endpoint,
                "--mavlink", mavlink, "--log", str(log), "--print-every", "5",
-               *(["--map-out", str(map_dir)] if map_dir is not None else []), *overrides]
+               *(["--flight-dir", str(flight_dir)] if flight_dir is not None else []), *overrides]
         self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, bufsize=1,
                                      env={**os.environ, "PYTHONUNBUFFERED": "1"})
         self.ready = threading.Event()
@@ -146,12 +147,13 @@ def fly_flight(cfg: Config, config_path: str, overrides: list[str], log: Path, o
     from onboard.runtime.flight_log import read_flight_log
 
     out.mkdir(parents=True, exist_ok=True)
+    shutil.rmtree(out / "flight", ignore_errors=True)  # a new flight each run (a folder left there would be resumed)
     t0 = time.perf_counter()
     print(f"[2/5] starting the MAVLink receiver (udpin:127.0.0.1:{mavlink_port}) and the onboard process", flush=True)
     # the autopilot stand-in receives at the transport's priority (a real autopilot has its own processor)
     listener = MavlinkListener(f"udpin:127.0.0.1:{mavlink_port}", cfg.zenoh.realtime_priority).start()
     onboard = OnboardSubprocess(config_path, overrides, out / "onboard.mcap", f"udpout:127.0.0.1:{mavlink_port}",
-                                zenoh_endpoint, out / "map" if cfg.gs.enabled else None)
+                                zenoh_endpoint, out / "flight" if cfg.gs.enabled else None)
     try:
         onboard.wait_ready(cfg.gs.live_start_timeout_s + 120)
         print(f"[3/5] replaying the flight over Zenoh in real time ({cfg.rig.rate_hz:g} Hz) into the onboard process",
@@ -218,7 +220,7 @@ def fly_flight(cfg: Config, config_path: str, overrides: list[str], log: Path, o
         "keyframes_per_s": sum(r["keyframe"] for r in records) / duration_s if duration_s else None,
         "degraded_statuses": sum(bool(s.get("degraded")) for s in read_flight_log(out / "onboard.mcap")["/slam/status"]),
         "mapping": final.get("mapping"),
-        "map_ply": str(out / "map" / "gaussians.ply") if (out / "map" / "gaussians.ply").exists() else None,
+        "flight": _flight_summary(out / "flight"),
         "wall_s": time.perf_counter() - t0,
         "report": str(paths["markdown"]),
         "plot": str(paths["plot"]),
@@ -241,15 +243,38 @@ def run_main_job(cfg: Config, config_path: str, overrides: list[str], out: Path,
     return summary
 
 
+def _flight_summary(flight_dir: Path) -> Optional[dict]:
+    """The flight folder the onboard process wrote, every submap validated (None when there is none)."""
+    from onboard.submap.format import FlightFormatError, read_flight, validate_flight
+
+    if not (flight_dir / "flight.json").exists():
+        return None
+    try:
+        flight = read_flight(flight_dir)
+        submaps = validate_flight(flight_dir)
+    except FlightFormatError as e:
+        return {"dir": str(flight_dir), "error": str(e)}
+    return {"dir": str(flight_dir), "complete": bool(flight.get("complete")),
+            "submaps": [{"id": m.submap_id, "keyframes": len(m.keyframes), "gaussians": len(m.gaussians),
+                         "images": len(m.images), "length_m": round(m.length_m, 2)} for m in submaps],
+            "mb": round(sum(e["bytes"] for e in flight["submaps"]) / 1e6, 2)}
+
+
 def _map_rows(s: dict) -> list[str]:
     m = s.get("mapping")
     if not m:
         return ["| Gaussian map | off (gs.enabled: false) |"]
     kept = 100 * m["processed"] / m["submitted"] if m["submitted"] else 0.0
+    f = s.get("flight") or {}
+    if "error" in f:
+        stored = f"invalid: {f['error']}"
+    else:
+        parts = [f"{sm['id']}: {sm['keyframes']} keyframes, {sm['gaussians']} Gaussians" for sm in f.get("submaps", [])]
+        stored = f"{len(parts)} submaps, {f.get('mb', 0)} MB, all valid ({'; '.join(parts)}) in {f.get('dir')}"
     return [f"| mapping keyframes mapped / offered (dropped from the backlog) | {m['processed']} / {m['submitted']} "
             f"({kept:.0f} %; {m['dropped_backlog']} dropped) |",
             f"| GS tracking: tracked / rejected / skipped | {m['tracked']} / {m['rejected']} / {m['skipped']} |",
-            f"| Gaussians in the map | {m['gaussians']} ({s.get('map_ply')}) |"]
+            f"| flight folder | {stored} |"]
 
 
 def format_main_summary(s: dict) -> str:

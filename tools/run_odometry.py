@@ -1,6 +1,7 @@
 """``lsg odometry``: the stereo odometry (with the Gaussian map unless ``gs.enabled=false``, mapped in the frame's
-call) over a whole sequence -> TUM + KITTI trajectories, per-frame log, the map (``map/gaussians.ply``,
-``map/keyframes.tum``), evaluation report when the sequence has ground truth, and latency figures."""
+call) over a whole sequence -> TUM + KITTI trajectories, per-frame log, the map (the flight folder ``flight/``: its submaps'
+Gaussians and keyframes), the mapping keyframes' poses (``keyframes.tum``), evaluation report when the sequence has
+ground truth, and latency figures."""
 
 from __future__ import annotations
 
@@ -51,7 +52,7 @@ def run_odometry(frames: Iterable[StereoFrame], cfg: Config, out_dir: str | Path
             if odometry is None:
                 initial = frame.T_world_cam if frame.T_world_cam is not None else np.eye(4)
                 odometry = SlamEstimator(cfg, calibration=frame.calibration, initial_pose=initial, live=False,
-                                         map_dir=out / "map")
+                                         flight_dir=out / "flight")
             r = odometry.process(frame)
             results.append(r)
             if frame.T_world_cam is not None:
@@ -62,7 +63,7 @@ def run_odometry(frames: Iterable[StereoFrame], cfg: Config, out_dir: str | Path
                                   "reset_counter": r.reset_counter, "latency_ms": r.latency_s * 1e3}) + "\n")
             if progress:
                 progress(len(results), total or len(results))
-    map_paths = odometry.close() if odometry is not None else {}
+    store = odometry.close() if odometry is not None else {}
     if not results:
         raise ValueError("the sequence yielded no frame")
     posed = [r for r in results if r.posed]  # frames the odometry could not pose have no pose in the trajectory
@@ -71,6 +72,10 @@ def run_odometry(frames: Iterable[StereoFrame], cfg: Config, out_dir: str | Path
     write_tum(out / "trajectory.tum", stamps, poses)
     write_kitti_poses(out / "trajectory_kitti.txt", poses)
     write_kitti_times(out / "times.txt", stamps)
+    mapped = [o for o in (odometry.outcomes if odometry is not None else []) if not o.skipped]
+    if mapped:
+        write_tum(out / "keyframes.tum", np.array([o.stamp_ns for o in mapped], np.int64),
+                  np.stack([o.T_world_cam for o in mapped]))
     summary = {
         "name": name,
         "frames": len(results),
@@ -82,7 +87,7 @@ def run_odometry(frames: Iterable[StereoFrame], cfg: Config, out_dir: str | Path
         "latency": latency_summary(results),
         "stage_ms_per_frame": {k: v * 1e3 / len(results) for k, v in odometry.stats.stage_s.items()},
         "mapping": odometry.mapping_status(),
-        "map": map_paths,
+        "map": store,
     }
     if gt_poses:
         from offboard.evaluation.report import evaluate_trajectory, write_report
@@ -119,5 +124,7 @@ def format_summary(s: dict) -> str:
     m = s.get("mapping")
     if m:
         lines.append(f"  Gaussian map: {m['processed']} mapping keyframes ({m['tracked']} tracked, {m['rejected']} "
-                     f"rejected, {m['skipped']} skipped), {m['gaussians']} Gaussians -> {s['map'].get('ply')}")
+                     f"rejected, {m['skipped']} skipped), {m['gaussians']} Gaussians in the last submap; "
+                     f"{s['map'].get('submaps', 0)} submaps ({s['map'].get('disk_mb', 0)} MB) -> "
+                     f"{s['map'].get('flight_dir')}")
     return "\n".join(lines)

@@ -7,13 +7,12 @@ A record is plain arrays: its bytes (:meth:`KeyframeRecord.to_bytes`) are an ``.
 
 from __future__ import annotations
 
-import io
-import zipfile
 from dataclasses import dataclass
 from typing import Optional
 
 import numpy as np
 
+from ..io.npz import npz_bytes, read_npz
 from .features import DescriptorMap, Features
 
 
@@ -29,7 +28,9 @@ class KeyframeRecord:
     T_world_cam (4, 4): the odometry's pose of the rectified left camera; image (H, W) or (H, W, 3) uint8: the left
     image; depth (H, W) float32 m, 0 = invalid: its stereo depth; features: the ALIKED keypoints (N, 2) that have
     stereo depth, with their descriptors (and the dense descriptor map when the odometry keeps it);
-    points_cam (N, 3): those keypoints lifted with the depth, camera frame.
+    points_cam (N, 3): those keypoints lifted with the depth, camera frame; edge_quality in [0, 1]: how good the
+    odometry's chain of poses from the previous record handed on is (its lowest pose quality since; set by whoever
+    picks the records, 1 by default).
     """
 
     index: int
@@ -40,6 +41,7 @@ class KeyframeRecord:
     depth: np.ndarray
     features: Features
     points_cam: np.ndarray
+    edge_quality: float = 1.0
 
     def to_bytes(self) -> bytes:
         """The record as an uncompressed ``.npz`` archive."""
@@ -47,23 +49,20 @@ class KeyframeRecord:
         arrays = {"meta": np.array([self.index, self.stamp_ns, self.reset_counter, *f.image_size], np.int64),
                   "T_world_cam": self.T_world_cam, "image": self.image, "depth": self.depth,
                   "keypoints": f.keypoints, "scores": f.scores, "descriptors": f.descriptors,
-                  "points_cam": self.points_cam}
+                  "points_cam": self.points_cam, "edge_quality": np.array([self.edge_quality], np.float64)}
         if f.descriptor_map is not None:
             m = f.descriptor_map
             arrays["map_geometry"] = np.array([*m.offset, *m.padded_size, m.scale], np.float64)
             arrays.update({f"map_c{i + 1}": c for i, c in enumerate(m.components)})
-        buffer = io.BytesIO()
-        np.savez(buffer, **arrays)
-        return buffer.getvalue()
+        return npz_bytes(arrays)
 
     @classmethod
     def from_bytes(cls, data: bytes) -> "KeyframeRecord":
         """Parse and check :meth:`to_bytes`' archive; :class:`KeyframeRecordError` on anything malformed."""
         try:
-            with np.load(io.BytesIO(data), allow_pickle=False) as z:
-                a = {k: z[k] for k in z.files}
-        except (ValueError, OSError, zipfile.BadZipFile, EOFError) as e:
-            raise KeyframeRecordError(f"not a keyframe record: {e}") from e
+            a = read_npz(data)
+        except ValueError as e:
+            raise KeyframeRecordError(f"not a keyframe record: {e}") from None
         missing = {"meta", "T_world_cam", "image", "depth", "keypoints", "scores", "descriptors", "points_cam"} - set(a)
         if missing:
             raise KeyframeRecordError(f"keyframe record lacks {sorted(missing)}")
@@ -71,9 +70,11 @@ class KeyframeRecord:
         if meta.shape != (5,):
             raise KeyframeRecordError(f"keyframe record meta has shape {meta.shape}, expected (5,)")
         image, depth = a["image"], a["depth"]
+        quality = a.get("edge_quality", np.ones(1))
         n = len(a["keypoints"])
         checks = [
             (a["T_world_cam"].shape == (4, 4) and np.isfinite(a["T_world_cam"]).all(), "T_world_cam is not a finite 4x4"),
+            (quality.shape == (1,) and 0.0 <= float(quality[0]) <= 1.0, "edge_quality is not one number in [0, 1]"),
             (image.dtype == np.uint8 and image.ndim in (2, 3), "image is not (H, W[, 3]) uint8"),
             (depth.dtype == np.float32 and depth.shape == image.shape[:2], "depth is not float32 of the image's size"),
             (a["keypoints"].shape == (n, 2) and a["scores"].shape == (n,) and a["descriptors"].ndim == 2
@@ -92,4 +93,4 @@ class KeyframeRecord:
         features = Features(a["keypoints"].astype(np.float32), a["scores"].astype(np.float32),
                             a["descriptors"].astype(np.float32), (int(meta[3]), int(meta[4])), descriptor_map)
         return cls(int(meta[0]), int(meta[1]), int(meta[2]), a["T_world_cam"].astype(np.float64), image, depth,
-                   features, a["points_cam"].astype(np.float64))
+                   features, a["points_cam"].astype(np.float64), float(quality[0]))

@@ -21,6 +21,8 @@ Threads, so that receiving never waits for compute:
   process that has stopped sending poses.
 - The recorder thread writes the flight log and sends HEARTBEAT; the status (counters, tracking
   state, latency) goes out at ``runtime.status_hz``.
+- With a flight folder and ``store.upload``, the closed submaps are announced and served to the
+  ground from a thread of lower priority (``upload.py``).
 
 ``stop()`` (SIGINT / SIGTERM in ``lsg onboard``) finishes the frame in work, closes the log and
 the connections. Nothing a peer sends or fails to send stops the process.
@@ -50,6 +52,7 @@ from .mavlink_out import BodyOdometry, MavlinkSender, mavlink_quality
 from .messages import FrameSizeError, MessageError, PoseMessage, decode_frame, encode_pose, encode_status
 from .realtime import RealtimeSection, promote_zenoh_threads, zenoh_thread_policies
 from .transport import keys, open_session
+from .upload import SubmapUploader
 
 
 class Estimator(Protocol):
@@ -130,7 +133,8 @@ class OnboardProcess:
     STAMP_CLOCK_TOLERANCE_NS = 5_000_000_000  # stamps this close to the wall clock are taken as on this computer's clock
 
     def __init__(self, cfg: Config, estimator: Estimator, log_path: Optional[str | Path] = None,
-                 session=None) -> None:
+                 session=None, flight_dir: Optional[str | Path] = None) -> None:
+        """flight_dir: the estimator's flight folder, whose closed submaps are uploaded (``store.upload``)."""
         self.cfg = cfg
         self.estimator = estimator
         self.calibration = cfg.rig.calibration
@@ -166,6 +170,8 @@ class OnboardProcess:
         self._subscriber = None
         self._pose_pub = self.session.declare_publisher(self.keys["pose"])
         self._status_pub = self.session.declare_publisher(self.keys["status"])
+        self.uploader = SubmapUploader(self.session, cfg.zenoh.prefix, flight_dir, cfg.store) \
+            if flight_dir is not None and cfg.store.upload else None
 
     # -- life cycle ---------------------------------------------------------------------------
     def start(self) -> "OnboardProcess":
@@ -196,6 +202,8 @@ class OnboardProcess:
         for name in ("estimator", "status"):
             self._threads[name].join(timeout)
         self.estimator.close()
+        if self.uploader is not None:
+            self.uploader.close(self.cfg.store.upload_linger_s)
         self._drain.set()
         self._threads["recorder"].join(timeout)
         final = self.status()
@@ -390,6 +398,7 @@ class OnboardProcess:
             "pose_age": {**_percentiles(ages), "max_ms": round(self._age_max_s * 1e3, 2),
                          "from": self._stamp_clock or "unknown"},
             "mapping": getattr(self.estimator, "mapping_status", lambda: None)(),
+            "upload": None if self.uploader is None else self.uploader.status(),
             "zenoh_threads": zenoh_thread_policies(),
             "mavlink": {"connection": self.cfg.mavlink.connection, "sent": self.mavlink.sent,
                         "errors": self.mavlink.errors, "last_error": self.mavlink.last_error},

@@ -11,6 +11,10 @@ For each mapping keyframe (a :class:`KeyframeRecord` with its odometry pose):
 
 The correction it gives the frame-rate stream is ``T_tracked @ inv(T_odometry)`` of the keyframe: frames after it are
 chained from the corrected pose.
+
+Continuous submaps (the paper's): the map is the active submap only. When the trajectory inside it exceeds
+``submap.length_m`` it is closed (handed to ``on_submap``: the store writes it) and a new one starts from the same
+keyframe, seeded again from it, so that neighbouring submaps share their boundary keyframe.
 """
 
 from __future__ import annotations
@@ -18,8 +22,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Optional
+from typing import Callable, Optional
 
 import numpy as np
 import torch
@@ -29,10 +32,10 @@ from ..frontend.features import Features, LightGlueMatcher
 from ..frontend.keyframe_record import KeyframeRecord
 from ..geometry.camera import PinholeIntrinsics
 from ..geometry.se3 import inverse, transform_points
-from ..io.trajectory_files import write_tum
 from ..mapping.mapper import GaussianMapper, MappingStep
 from ..mapping.view import MappingView
-from ..splat.ply import save_ply
+from ..submap.format import Submap, encode_image
+from ..submap.keyframes import KeyframeDatabase, KeyframeEntry
 from ..tracking.gs_tracker import TrackingResult, WarpTerms, track
 
 log = logging.getLogger(__name__)
@@ -57,12 +60,15 @@ class KeyframeOutcome:
     seeded: int
     timings_s: dict = field(default_factory=dict)
     tracking_iterations: int = 0
+    submap_id: int = 0
+    closed_submap: bool = False
 
     def to_json(self) -> dict:
         return {"index": self.index, "stamp_ns": self.stamp_ns, "T_odometry": self.T_odometry.tolist(),
                 "T_prior": self.T_prior.tolist(), "T_world_cam": self.T_world_cam.tolist(), "tracked": self.tracked,
                 "skipped": self.skipped, "reason": self.reason, "matches": self.matches, "gaussians": self.gaussians,
-                "seeded": self.seeded, "timings_s": self.timings_s, "tracking_iterations": self.tracking_iterations}
+                "seeded": self.seeded, "timings_s": self.timings_s, "tracking_iterations": self.tracking_iterations,
+                "submap_id": self.submap_id, "closed_submap": self.closed_submap}
 
     @classmethod
     def from_json(cls, d: dict) -> "KeyframeOutcome":
@@ -71,7 +77,7 @@ class KeyframeOutcome:
         return cls(int(d["index"]), int(d["stamp_ns"]), poses["T_odometry"], poses["T_prior"], poses["T_world_cam"],
                    bool(d["tracked"]), bool(d["skipped"]), str(d["reason"]), int(d["matches"]), int(d["gaussians"]),
                    int(d["seeded"]), {str(k): float(v) for k, v in d["timings_s"].items()},
-                   int(d["tracking_iterations"]))
+                   int(d["tracking_iterations"]), int(d["submap_id"]), bool(d["closed_submap"]))
 
     @property
     def rejected(self) -> bool:
@@ -90,22 +96,48 @@ class _Previous:
     T_odometry: np.ndarray
     T_world_cam: np.ndarray
     view: MappingView
+    reset_counter: int
+
+
+class _ActiveSubmap:
+    """The keyframe entries, encoded images and trajectory length of the submap being mapped."""
+
+    def __init__(self, submap_id: int) -> None:
+        self.submap_id = submap_id
+        self.entries: list[KeyframeEntry] = []
+        self.images: dict[int, bytes] = {}
+        self.length_m = 0.0
+
+    def add(self, entry: KeyframeEntry, image: Optional[bytes]) -> None:
+        if self.entries:
+            self.length_m += float(np.linalg.norm(entry.T_world_cam[:3, 3] - self.entries[-1].T_world_cam[:3, 3]))
+        self.entries.append(entry)
+        if image is not None:
+            self.images[entry.keyframe_id] = image
 
 
 class GaussianSlam:
-    """The Gaussian map of one flight and the poses of its mapping keyframes."""
+    """The Gaussian map of one flight (its active submap) and the poses of its mapping keyframes."""
 
     def __init__(self, cfg: Config, intrinsics: PinholeIntrinsics, matcher: Optional[LightGlueMatcher],
-                 backend: str = "auto") -> None:
-        """matcher: LightGlue for the warp terms (None: no warp loss)."""
+                 backend: str = "auto", on_submap: Optional[Callable[[Submap], object]] = None,
+                 first_submap_id: int = 0) -> None:
+        """matcher: LightGlue for the warp terms (None: no warp loss); on_submap: takes each closed submap (the
+        store's ``write``; None: closed submaps are dropped); first_submap_id: the id of the first one."""
         self.cfg = cfg
         self.intrinsics = intrinsics
         self.matcher = matcher
         self.backend = backend
-        self.mapper = GaussianMapper(cfg.mapping, seed=cfg.gs.seed, backend=backend)
+        self.on_submap = on_submap
+        self.submap = _ActiveSubmap(first_submap_id)
+        self.mapper = self._new_mapper()
         self.outcomes: list[KeyframeOutcome] = []
         self.gaussian_counts: list[tuple[int, int]] = []  # (keyframe index, Gaussians after it)
         self._previous: Optional[_Previous] = None
+
+    def _new_mapper(self) -> GaussianMapper:
+        """An empty map for the active submap (its window's random choice seeded by the submap id)."""
+        return GaussianMapper(self.cfg.mapping, seed=self.cfg.gs.seed + self.submap.submap_id, backend=self.backend)
 
     def process(self, record: KeyframeRecord) -> KeyframeOutcome:
         """Track and map one mapping keyframe; bad input (no valid depth, NaN) gives a skipped outcome and a log line."""
@@ -130,17 +162,57 @@ class GaussianSlam:
             view.T_world_cam = result.T_world_cam
         step: MappingStep = self.mapper.add_keyframe(view)
         timings["seed"], timings["map"] = step.seed_s, step.optimise_s
+        tracked = result is not None and result.accepted
+        submap_id = self.submap.submap_id
+        self.submap.add(self._entry(record, view.T_world_cam, tracked), self._image(record))
+        closed = self.submap.length_m > self.cfg.submap.length_m
+        if closed:
+            t = time.perf_counter()
+            boundary = (self.submap.entries[-1], self.submap.images.get(record.index))
+            self._close_submap()
+            self.submap.add(*boundary)  # the boundary keyframe is the first of the next submap too
+            step = self.mapper.add_keyframe(view)
+            timings["submap"] = time.perf_counter() - t
         f = record.features
         self._previous = _Previous(Features(f.keypoints, f.scores, f.descriptors, f.image_size), record.T_world_cam,
-                                   view.T_world_cam, view)
+                                   view.T_world_cam, view, record.reset_counter)
         self.gaussian_counts.append((record.index, step.gaussians))
         reason = "" if result is None else result.reason
         if result is None:
             reason = "first keyframe" if len(self.outcomes) == 0 else "empty map"
         return self._keep(KeyframeOutcome(record.index, record.stamp_ns, record.T_world_cam, prior, view.T_world_cam,
-                                          result is not None and result.accepted, False, reason, matches,
-                                          step.gaussians, step.seeded, timings,
-                                          0 if result is None else result.iterations))
+                                          tracked, False, reason, matches, step.gaussians, step.seeded, timings,
+                                          0 if result is None else result.iterations, submap_id, closed))
+
+    # -- submaps ------------------------------------------------------------------------------
+    def _entry(self, record: KeyframeRecord, T_world_cam: np.ndarray, tracked: bool) -> KeyframeEntry:
+        """The keyframe database's entry, with the odometry's edge from the previous mapping keyframe (none after a
+        restarted pose chain)."""
+        p = self._previous
+        if p is None or p.reset_counter != record.reset_counter:
+            return KeyframeEntry.from_record(record, T_world_cam, tracked, np.eye(4), 0.0)
+        return KeyframeEntry.from_record(record, T_world_cam, tracked, inverse(p.T_odometry) @ record.T_world_cam,
+                                         record.edge_quality)
+
+    def _image(self, record: KeyframeRecord) -> Optional[bytes]:
+        store = self.cfg.store
+        return encode_image(record.image, store.image_format, store.jpeg_quality) if store.keyframe_images else None
+
+    def _close_submap(self) -> Optional[Submap]:
+        """Hand the active submap to ``on_submap`` and start an empty one."""
+        active, closed = self.submap, None
+        if active.entries and self.mapper.gaussians is not None:
+            closed = Submap(active.submap_id, self.mapper.gaussians, KeyframeDatabase.from_entries(active.entries),
+                            active.images, active.length_m)
+            if self.on_submap is not None:
+                self.on_submap(closed)
+        self.submap = _ActiveSubmap(active.submap_id + (closed is not None))
+        self.mapper = self._new_mapper()
+        return closed
+
+    def finish(self) -> Optional[Submap]:
+        """End of the flight: the active submap is closed (and handed on) as it is."""
+        return self._close_submap()
 
     def _keep(self, outcome: KeyframeOutcome) -> KeyframeOutcome:
         self.outcomes.append(outcome)
@@ -192,19 +264,3 @@ class GaussianSlam:
         return WarpTerms(torch.as_tensor(points, dtype=dtype), torch.as_tensor(uv_cur, dtype=dtype),
                          torch.as_tensor(prev.record_features.descriptors[m.index0[keep]], dtype=dtype),
                          record.features.descriptor_map, scale)
-
-    # -- outputs ------------------------------------------------------------------------------
-    def save(self, out_dir) -> dict:
-        """The map as 3DGS PLY (``gaussians.ply``) and the mapping keyframes' poses (``keyframes.tum``)."""
-        out = Path(out_dir)
-        out.mkdir(parents=True, exist_ok=True)
-        paths = {}
-        if self.mapper.gaussians is not None:
-            save_ply(self.mapper.gaussians, out / "gaussians.ply")
-            paths["ply"] = str(out / "gaussians.ply")
-        kept = [o for o in self.outcomes if not o.skipped]
-        if kept:
-            write_tum(out / "keyframes.tum", np.array([o.stamp_ns for o in kept], np.int64),
-                      np.stack([o.T_world_cam for o in kept]))
-            paths["keyframes"] = str(out / "keyframes.tum")
-        return paths

@@ -6,6 +6,9 @@ The live hand-over is a ``multiprocessing`` pipe carrying bytes only, never pick
 :class:`KeyframeRecord` archive, an outcome comes back as JSON. Keyframes wait in a backlog of ``gs.live_backlog``;
 when it is full the oldest waiting one is dropped and counted. If the mapping process dies, the odometry goes on
 uncorrected and the status says so.
+
+With a flight folder (opened by ``onboard.submap.store.open_flight``), the closed submaps are written into it where
+the mapping runs, and :meth:`close` writes the last one and marks the flight complete.
 """
 
 from __future__ import annotations
@@ -25,13 +28,14 @@ import numpy as np
 from ..config import Config
 from ..frontend.features import REPO_MODELS, LightGlueMatcher
 from ..frontend.keyframe_record import KeyframeRecord
-from ..geometry.camera import StereoCalibration
+from ..geometry.camera import PinholeIntrinsics, StereoCalibration
+from ..submap.store import SubmapStore
 from .gaussian_slam import GaussianSlam, KeyframeOutcome
 
 log = logging.getLogger(__name__)
 
-_KEYFRAME, _SAVE, _QUIT = b"K", b"S", b"Q"
-_READY, _OUTCOME, _SAVED, _ERROR = b"R", b"O", b"D", b"E"
+_KEYFRAME, _FINISH, _QUIT = b"K", b"F", b"Q"
+_READY, _OUTCOME, _FINISHED, _ERROR = b"R", b"O", b"D", b"E"
 
 
 class _Counts:
@@ -57,11 +61,30 @@ class _Counts:
         return dict(vars(self))
 
 
+def slam_with_store(cfg: Config, intrinsics: PinholeIntrinsics, matcher: Optional[LightGlueMatcher],
+                    flight_dir: Optional[str | Path]) -> tuple[GaussianSlam, Optional[SubmapStore]]:
+    """The Gaussian SLAM writing its closed submaps into ``flight_dir`` (None: kept nowhere)."""
+    store = None if flight_dir is None else SubmapStore(flight_dir, cfg.store)
+    slam = GaussianSlam(cfg, intrinsics, matcher, on_submap=None if store is None else store.write,
+                        first_submap_id=0 if store is None else store.next_submap_id)
+    return slam, store
+
+
+def _finish(slam: GaussianSlam, store: Optional[SubmapStore]) -> dict:
+    """End of flight: the last submap written, the flight marked complete; the store's status."""
+    slam.finish()
+    if store is None:
+        return {}
+    store.finish()
+    return store.status()
+
+
 class InlineMapping:
     """Each mapping keyframe tracked and mapped in the caller's thread, at once."""
 
-    def __init__(self, cfg: Config, calibration: StereoCalibration, matcher: Optional[LightGlueMatcher]) -> None:
-        self.slam = GaussianSlam(cfg, calibration.intrinsics, matcher)
+    def __init__(self, cfg: Config, calibration: StereoCalibration, matcher: Optional[LightGlueMatcher],
+                 flight_dir: Optional[str | Path] = None) -> None:
+        self.slam, self.store = slam_with_store(cfg, calibration.intrinsics, matcher, flight_dir)
         self.counts = _Counts()
         self._outcomes: list[KeyframeOutcome] = []
 
@@ -77,13 +100,15 @@ class InlineMapping:
         return out
 
     def status(self) -> dict:
-        return {"mode": "inline", **self.counts.as_dict()}
+        return {"mode": "inline", **self.counts.as_dict(), "submap": self.slam.submap.submap_id,
+                **({} if self.store is None else {"store": self.store.status()})}
 
     def degraded(self) -> list[str]:
         return []
 
-    def close(self, save_dir: Optional[str | Path] = None) -> dict:
-        return self.slam.save(save_dir) if save_dir is not None else {}
+    def close(self) -> dict:
+        """Write the last submap and mark the flight complete; the store's status ({} without a flight folder)."""
+        return _finish(self.slam, self.store)
 
 
 def _warm_up(slam: GaussianSlam) -> None:
@@ -114,7 +139,7 @@ def live_config(cfg: Config) -> Config:
     return cfg.model_copy(update={"mapping": mapping, "tracking": tracking})
 
 
-def _worker(conn, config_json: str) -> None:
+def _worker(conn, config_json: str, flight_dir: Optional[str]) -> None:
     """The mapping process: records in, outcomes out, until told to quit or the pipe closes."""
     try:
         os.nice(Config.model_validate_json(config_json).gs.live_nice)
@@ -129,7 +154,7 @@ def _worker(conn, config_json: str) -> None:
     torch.set_num_threads(threads)
     models = REPO_MODELS if cfg.features.models_dir is None else cfg.resolve_path(cfg.features.models_dir)
     matcher = LightGlueMatcher(cfg.features, models) if cfg.tracking.warp_loss else None
-    slam = GaussianSlam(cfg, cfg.rig.calibration.intrinsics, matcher)
+    slam, store = slam_with_store(cfg, cfg.rig.calibration.intrinsics, matcher, flight_dir)
     _warm_up(slam)
     conn.send_bytes(_READY)
     while True:
@@ -141,9 +166,11 @@ def _worker(conn, config_json: str) -> None:
         try:
             if kind == _KEYFRAME:
                 outcome = slam.process(KeyframeRecord.from_bytes(body))
-                conn.send_bytes(_OUTCOME + json.dumps(outcome.to_json()).encode())
-            elif kind == _SAVE:
-                conn.send_bytes(_SAVED + json.dumps(slam.save(body.decode())).encode())
+                reply = {"outcome": outcome.to_json(), "submap": slam.submap.submap_id,
+                         "store": None if store is None else store.status()}
+                conn.send_bytes(_OUTCOME + json.dumps(reply).encode())
+            elif kind == _FINISH:
+                conn.send_bytes(_FINISHED + json.dumps(_finish(slam, store)).encode())
             elif kind == _QUIT:
                 return
         except Exception as e:  # one bad keyframe must not end the map: say so, go on
@@ -154,13 +181,17 @@ def _worker(conn, config_json: str) -> None:
 class LiveMapping:
     """The Gaussian SLAM in a mapping process; :meth:`submit` never blocks."""
 
-    def __init__(self, cfg: Config) -> None:
+    def __init__(self, cfg: Config, flight_dir: Optional[str | Path] = None) -> None:
+        """flight_dir: where the mapping process writes the closed submaps (opened by ``open_flight``)."""
         self.cfg = cfg
         self.counts = _Counts()
+        self.store_status: Optional[dict] = None
+        self.submap_id = 0
         context = multiprocessing.get_context("spawn")
         self._conn, child = context.Pipe()
-        self._process = context.Process(target=_worker, args=(child, cfg.model_dump_json()), name="lsg-mapping",
-                                         daemon=True)
+        folder = None if flight_dir is None else str(Path(flight_dir).resolve())
+        self._process = context.Process(target=_worker, args=(child, cfg.model_dump_json(), folder),
+                                         name="lsg-mapping", daemon=True)
         self._process.start()
         child.close()
         try:
@@ -213,10 +244,12 @@ class LiveMapping:
                 self._fail(f"the mapping process is gone ({type(e).__name__})")
                 return
             if reply[:1] == _OUTCOME:
-                outcome = KeyframeOutcome.from_json(json.loads(reply[1:]))
+                message = json.loads(reply[1:])
+                outcome = KeyframeOutcome.from_json(message["outcome"])
                 with self._lock:
                     self.counts.add(outcome, time.perf_counter() - t)
                     self._outcomes.append(outcome)
+                    self.store_status, self.submap_id = message["store"], message["submap"]
             else:
                 self._errors += 1
                 log.warning("mapping process: keyframe %d failed: %s", record.index, reply[1:].decode(errors="replace"))
@@ -232,31 +265,32 @@ class LiveMapping:
         with self._lock:
             waiting = len(self._pending)
             counts = self.counts.as_dict()
-        return {"mode": "live", **counts, "waiting": waiting, "errors": self._errors,
-                "health": "ok" if self.failed is None else f"failed: {self.failed}"}
+        return {"mode": "live", **counts, "waiting": waiting, "errors": self._errors, "submap": self.submap_id,
+                "health": "ok" if self.failed is None else f"failed: {self.failed}",
+                **({} if self.store_status is None else {"store": self.store_status})}
 
     def degraded(self) -> list[str]:
         if self.failed is not None:
             return [f"gaussian map off: {self.failed}"]
         return []
 
-    def close(self, save_dir: Optional[str | Path] = None, timeout: float = 120.0) -> dict:
-        """Finish the keyframes waiting (within ``timeout``), save the map to ``save_dir`` if given, stop the process."""
+    def close(self, timeout: float = 120.0) -> dict:
+        """Finish the keyframes waiting (within ``timeout``), write the last submap and mark the flight complete, stop
+        the process; the store's status ({} without a flight folder or when the process is gone)."""
         with self._lock:
             self._closing = True
             self._lock.notify_all()
         self._link.join(timeout)
-        paths: dict = {}
+        status: dict = {}
         if self.failed is None and not self._link.is_alive():
             try:
-                if save_dir is not None:
-                    self._conn.send_bytes(_SAVE + str(Path(save_dir).resolve()).encode())
-                    reply = self._conn.recv_bytes() if self._conn.poll(timeout) else b""
-                    paths = json.loads(reply[1:]) if reply[:1] == _SAVED else {}
+                self._conn.send_bytes(_FINISH)
+                reply = self._conn.recv_bytes() if self._conn.poll(timeout) else b""
+                status = json.loads(reply[1:]) if reply[:1] == _FINISHED else {}
                 self._conn.send_bytes(_QUIT)
             except (EOFError, OSError):
                 pass
         self._process.join(10)
         if self._process.is_alive():
             self._process.kill()
-        return paths
+        return status

@@ -52,7 +52,8 @@ class GaussianMap:
         in (0, 1), quats (N, 4) (default identity), keyframe_ids (N,) (default 0)."""
         means = torch.as_tensor(means, dtype=dtype)
         n = means.shape[0]
-        scales = torch.as_tensor(scales, dtype=dtype).reshape(n, -1)
+        scales = torch.as_tensor(scales, dtype=dtype)
+        scales = scales.reshape(n, -1) if n else scales.reshape(0, 1 if isotropic or scales.ndim < 2 else scales.shape[-1])
         if scales.shape[1] not in (1, 3):
             raise ValueError(f"scales must be (N,), (N, 1) or (N, 3), got {tuple(scales.shape)}")
         if isotropic and scales.shape[1] == 3:

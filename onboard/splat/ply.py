@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..io.atomic import replace_file
 from .gaussians import GaussianMap
 
 SH_C0 = 0.28209479177387814
@@ -30,9 +31,8 @@ class PlyError(ValueError):
         super().__init__(f"{path}: {message}")
 
 
-def save_ply(gaussians: GaussianMap, path: str | Path) -> None:
-    """Write ``gaussians`` to ``path`` (written to ``path.partial`` first, then renamed)."""
-    path = Path(path)
+def ply_bytes(gaussians: GaussianMap) -> bytes:
+    """``gaussians`` as the bytes of a 3DGS PLY file."""
     n = len(gaussians)
     with torch.no_grad():
         rows = np.zeros(n, dtype=DTYPE)
@@ -51,14 +51,15 @@ def save_ply(gaussians: GaussianMap, path: str | Path) -> None:
         rows["keyframe_id"] = gaussians.keyframe_ids.cpu().numpy()
     header = ["ply", "format binary_little_endian 1.0", f"element vertex {n}"]
     header += [f"property float {name}" for name in FLOAT_FIELDS] + ["property int keyframe_id", "end_header"]
-    partial = path.with_name(path.name + ".partial")
-    with open(partial, "wb") as f:
-        f.write(("\n".join(header) + "\n").encode("ascii"))
-        f.write(rows.tobytes())
-    partial.replace(path)
+    return ("\n".join(header) + "\n").encode("ascii") + rows.tobytes()
 
 
-def _parse_header(path: Path, data: bytes) -> tuple[int, list[tuple[str, str]], int]:
+def save_ply(gaussians: GaussianMap, path: str | Path) -> None:
+    """Write ``gaussians`` to ``path`` atomically (the old file or the new one, never half of one)."""
+    replace_file(path, ply_bytes(gaussians))
+
+
+def _parse_header(path, data: bytes) -> tuple[int, list[tuple[str, str]], int]:
     end = data.find(b"end_header\n")
     if not data.startswith(b"ply\n") or end < 0:
         raise PlyError(path, "not a PLY file (no 'ply' magic or no end_header)")
@@ -69,6 +70,8 @@ def _parse_header(path: Path, data: bytes) -> tuple[int, list[tuple[str, str]], 
     for line in lines[1:]:
         parts = line.split()
         if parts[:2] == ["element", "vertex"] and len(parts) == 3:
+            if not parts[2].isdigit() or len(parts[2]) > 12:
+                raise PlyError(path, f"bad vertex count {parts[2][:20]!r}")
             count, in_vertex = int(parts[2]), True
         elif parts[:1] == ["element"]:
             in_vertex = False
@@ -89,6 +92,11 @@ def load_ply(path: str | Path, isotropic: bool | None = None) -> GaussianMap:
         data = path.read_bytes()
     except OSError as e:
         raise PlyError(path, f"cannot read: {e.strerror or e}") from None
+    return parse_ply(data, path, isotropic)
+
+
+def parse_ply(data: bytes, path: str | Path = "<bytes>", isotropic: bool | None = None) -> GaussianMap:
+    """:func:`load_ply` of a file's bytes already read (``path`` names it in errors)."""
     count, props, offset = _parse_header(path, data)
     types = {"float": "<f4", "float32": "<f4", "double": "<f8", "int": "<i4", "int32": "<i4", "uint": "<u4",
              "uchar": "u1", "uint8": "u1", "short": "<i2", "ushort": "<u2", "char": "i1"}

@@ -11,7 +11,8 @@ SLAMs side by side over the first ``--ablation-frames`` of each flight (default:
 Prints: ATE RMSE (SE(3)-aligned) of the mapping keyframes (odometry vs GS-tracked) and of every frame's pose (the
 MAVLink stream, with and without the correction); the ablation; PSNR / SSIM of held-out frames (every 7th frame but every
 35th, not keyframes, at most 30: posed by the corrected odometry, then tracked against the final map with the color
-loss; masked by silhouette > 0.99); CPU time per mapping keyframe and Gaussians.
+loss; masked by silhouette > 0.99); CPU time per mapping keyframe and Gaussians. The map is one submap here
+(``submap.length_m`` 10^6): the held-out frames are rendered against the whole flight's map.
 Writes runs/bench_slam/<flight>/: gaussians.ply, keyframes.tum, renders (render | real) and summary.json.
 
     python -m tools.bench.slam [--frames N] [--ablation-frames N] [--flights urban indoor]
@@ -33,10 +34,12 @@ from onboard.config import Config, load_config
 from onboard.frontend.features import Features
 from onboard.frontend.keyframe_record import KeyframeRecord
 from onboard.frontend.odometry import StereoOdometry
+from onboard.io.trajectory_files import write_tum
 from onboard.mapping.view import MappingView
 from onboard.pipeline import PoseCorrection
 from onboard.slam.live import InlineMapping
 from onboard.slam.selection import MappingKeyframeSelector
+from onboard.splat.ply import save_ply
 from onboard.tracking.gs_tracker import track
 from tools.sim.simulator import StereoSimulator
 
@@ -67,7 +70,8 @@ def _ate(stamps, poses, gt) -> float:
 
 
 def run_flight(name: str, config: str, frames: int, ablation_frames: int, out: Path, extra: list[str]) -> dict:
-    base = [f"sim.trajectory.num_frames={frames}", "odometry.async_keyframes=false", "gs.live=false", *extra]
+    base = [f"sim.trajectory.num_frames={frames}", "odometry.async_keyframes=false", "gs.live=false",
+            "submap.length_m=1e6", *extra]
     cfg = load_config(REPO / "configs" / config, base)
     sim = StereoSimulator(cfg)
     selector = MappingKeyframeSelector(cfg.gs.keyframe_translation_m, cfg.gs.keyframe_rotation_deg)
@@ -144,7 +148,8 @@ def summarise(name, variants, odo_frames, held_out, gt, out: Path, ablation_fram
     s["gaussians_final"] = outcomes[-1].gaussians
     s["gaussians_over_time"] = full.mapping.slam.gaussian_counts
     s.update(held_out_quality(full, held_out, out))
-    full.mapping.slam.save(out)
+    save_ply(full.mapping.slam.mapper.gaussians, out / "gaussians.ply")
+    write_tum(out / "keyframes.tum", np.array(kf_stamps, np.int64), np.stack([o.T_world_cam for o in outcomes]))
     (out / "summary.json").write_text(json.dumps(s, indent=2) + "\n")
     return s
 
