@@ -9,7 +9,7 @@ from offboard.evaluation.image_metrics import psnr
 from onboard.config import MappingConfig
 from onboard.mapping.losses import ssim
 from onboard.mapping.mapper import GaussianMapper
-from onboard.mapping.ops import prune
+from onboard.mapping.ops import prune, sanitize_gradients
 from onboard.mapping.seeding import seed_gaussians, seed_mask
 from onboard.mapping.window import select_window
 from onboard.splat import GaussianMap, render
@@ -91,6 +91,22 @@ def test_prune_removes_faint_and_overgrown_gaussians_with_their_moments():
     kept, removed = prune(g, seeds, 0.005, 10.0, opt)
     assert removed == 2 and len(g) == 2 and torch.equal(kept, seeds[[1, 3]])
     assert opt.state[g.means]["exp_avg"].shape == (2, 3)
+
+
+def test_non_finite_gradients_and_gaussians_never_poison_the_map(scene):
+    mapper = GaussianMapper(MappingConfig(iterations=3))
+    mapper.add_keyframe(rendered_view(scene, pose(), 0))
+    n = len(mapper)
+    g = mapper.gaussians
+    g.means.grad = torch.full_like(g.means, float("nan"))
+    g.log_scales.grad = torch.full_like(g.log_scales, float("inf"))
+    sanitize_gradients(g)
+    assert torch.count_nonzero(g.means.grad) == 0 and torch.count_nonzero(g.log_scales.grad) == 0
+    with torch.no_grad():
+        g.means[:7] = float("nan")  # however it came there: the next keyframe heals the map and maps on
+    step = mapper.add_keyframe(rendered_view(scene, pose(0.02), 1))
+    assert len(mapper) == step.gaussians and step.gaussians >= n - 7
+    assert torch.isfinite(mapper.gaussians.means).all() and np.isfinite(step.loss)
 
 
 def test_the_window_takes_the_most_overlapping_keyframes_and_random_older_ones(scene):

@@ -65,7 +65,9 @@ class OnboardSubprocess:
     """``lsg onboard`` as a child process, its output relayed with a prefix."""
 
     def __init__(self, config: str, overrides: list[str], log: Path, mavlink: str,
-                 endpoint: str = ZENOH_ENDPOINT, flight_dir: Optional[Path] = None) -> None:
+                 endpoint: str = ZENOH_ENDPOINT, flight_dir: Optional[Path] = None, echo: bool = True) -> None:
+        """echo: relay the process's lines (prefixed) to this one's output."""
+        self.echo = echo
         cmd = [sys.executable, "-m", "tools.cli", "onboard", "--config", config, "--listen", endpoint,
                "--mavlink", mavlink, "--log", str(log), "--print-every", "5",
                *(["--flight-dir", str(flight_dir)] if flight_dir is not None else []), *overrides]
@@ -85,7 +87,7 @@ class OnboardSubprocess:
                 self.ready.set()
             if line.startswith("onboard: stopped; final status "):
                 self.final = json.loads(line.split("final status ", 1)[1])
-            else:
+            elif self.echo:
                 print(f"      | {line}", flush=True)
 
     def wait_ready(self, timeout: float) -> None:

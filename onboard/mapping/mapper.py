@@ -8,6 +8,7 @@ newest keyframe and a random other one of the window.
 
 from __future__ import annotations
 
+import logging
 import time
 from dataclasses import dataclass
 from typing import Optional
@@ -19,10 +20,12 @@ from ..config import MappingConfig
 from ..splat.gaussians import GaussianMap
 from ..splat.render import RenderOutput, render
 from .losses import masked_l1, ssim
-from .ops import prune
+from .ops import drop_non_finite, prune, sanitize_gradients
 from .seeding import seed_gaussians
 from .view import MappingView
 from .window import select_window
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -66,10 +69,20 @@ class GaussianMapper:
         return render(self.gaussians, view.camera, view.T_world_cam if T_world_cam is None else T_world_cam,
                       pose_delta=pose_delta, backend=self.backend)
 
+    def drop_non_finite(self) -> None:
+        """Remove Gaussians with a NaN or infinite parameter (not expected, the gradients are sanitised; but a map
+        must never stay poisoned: every render would refuse it)."""
+        if len(self):
+            before = len(self)
+            self._seed_log_scales = drop_non_finite(self.gaussians, self._seed_log_scales, self._optimizer)
+            if len(self) < before:
+                log.warning("gaussian map: %d Gaussians with non-finite parameters removed", before - len(self))
+
     def add_keyframe(self, view: MappingView) -> MappingStep:
         """Seed from ``view`` (at its pose), optimise over its window, prune."""
         cfg = self.cfg
         t0 = time.perf_counter()
+        self.drop_non_finite()
         with torch.no_grad():
             rendered = self.render(view) if len(self) else None
         new = seed_gaussians(view, rendered, cfg)
@@ -89,7 +102,9 @@ class GaussianMapper:
                 self._optimizer.zero_grad(set_to_none=True)
                 step_loss = view_loss(self.render(target), target, cfg)
                 step_loss.backward()
+                sanitize_gradients(self.gaussians)
                 self._optimizer.step()
+                self.drop_non_finite()
                 loss = float(step_loss.detach())
             self._seed_log_scales, pruned = prune(self.gaussians, self._seed_log_scales, cfg.prune_opacity,
                                                   cfg.prune_scale_factor, self._optimizer)

@@ -150,6 +150,7 @@ class GaussianSlam:
                                               True, problem, 0, len(self.mapper), 0, timings))
         view = MappingView.from_record(record, self.intrinsics, self.cfg.gs.render_scale, self.cfg.mapping.seed_max_depth_m)
         view.T_world_cam = prior
+        self.mapper.drop_non_finite()
         result: Optional[TrackingResult] = None
         matches = 0
         if len(self.mapper) and self._previous is not None:
