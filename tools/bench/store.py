@@ -174,7 +174,7 @@ def memory(frames: int, extra: list[str]) -> None:
         samples = sampler.stop()
     wall, dist = _distance_at(out, log)
     t = np.array([s[0] for s in samples], np.int64)
-    keep = t >= wall[0]
+    keep = (t >= wall[0]) & (t <= wall[-1])  # while the flight is flown (not the start-up, nor the shutdown)
     t, onboard_mb, mapping_mb = t[keep], np.array([s[1] for s in samples])[keep], np.array([s[2] for s in samples])[keep]
     km = dist[np.clip(np.searchsorted(wall, t) - 1, 0, len(dist) - 1)] / 1000
     total = onboard_mb + mapping_mb
