@@ -11,10 +11,13 @@ rig:
   baseline_m: 0.1101
   channels: 1
   rate_hz: 20.0
+  # The VI-sensor's mounting on the EuRoC MAV: the left camera in the body (FRD) frame, camera 19.1 deg
+  # down and rolled 2.9 deg, 6 cm left of and 2.5 cm below the IMU (the body's origin). Measured from
+  # V1_02's first ground-truth pose (the MAV standing level before take-off) and the sensor's T_BS.
   T_body_cam:
-    - [0.0, 0.0, 1.0, 0.0]
-    - [1.0, 0.0, 0.0, 0.0]
-    - [0.0, 1.0, 0.0, 0.0]
+    - [0.017606, -0.327298, 0.944757, -0.000316]
+    - [0.998556, 0.053714, -0.000000, -0.064017]
+    - [-0.050747, 0.943393, 0.327771, 0.025484]
     - [0.0, 0.0, 0.0, 1.0]
 stereo:
   max_depth_m: 30.0

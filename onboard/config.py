@@ -315,6 +315,22 @@ class MavlinkConfig(_Section):
     max_age_ms: float = Field(default=300.0, gt=0, description="a pose older than this (image time -> ready to send) "
                               "is not sent: ArduPilot's EKF takes external navigation at most 500 ms old and PX4's "
                               "EKF2_EV_DELAY goes up to 300 ms; a late pose would be fused as if it were fresh")
+    velocity_window_s: float = Field(default=0.4, ge=0, description="velocity: a fit over the poses of this window "
+                                     "(quadratic; 0: the difference of the last two poses)")
+    attitude_from_autopilot: bool = Field(default=True, description="tilt the local FRD frame by the autopilot's "
+                                          "ATTITUDE on the same link (at start and at re-initialisations); without "
+                                          "one the vehicle is taken as level at the first pose")
+    set_origin: Optional[list[float]] = Field(default=None, description="[latitude deg, longitude deg, altitude m]: "
+                                              "set the EKF origin (SET_GPS_GLOBAL_ORIGIN) at the autopilot's first "
+                                              "HEARTBEAT")
+
+    @field_validator("set_origin")
+    @classmethod
+    def _origin(cls, v: Optional[list[float]]) -> Optional[list[float]]:
+        if v is not None and (len(v) != 3 or not -90 <= v[0] <= 90 or not -180 <= v[1] <= 180
+                              or not all(np.isfinite(v))):
+            raise ValueError("must be [latitude -90..90, longitude -180..180, altitude m]")
+        return v
 
 
 class RuntimeConfig(_Section):

@@ -41,3 +41,13 @@ def test_simulate_command(tmp_path):
     from onboard.io.mcap_log import McapLogReader
 
     assert len(McapLogReader(out)) == 3
+
+
+def test_an_override_a_command_cannot_honour_is_an_error_naming_the_key(tmp_path, capsys):
+    assert main(["main", "--out", str(tmp_path), "mavlink.connection=udpout:10.0.0.2:14550"]) == 2
+    err = capsys.readouterr().err
+    assert "mavlink.connection cannot be overridden in lsg main" in err and "Traceback" not in err
+    assert main(["onboard", "--mavlink", "udpout:127.0.0.1:14999", "mavlink.connection=udpout:127.0.0.1:14998"]) == 2
+    assert "mavlink.connection is given by --mavlink too" in capsys.readouterr().err
+    assert main(["main", "--out", str(tmp_path), "zenoh={listen: ['tcp/0.0.0.0:7447']}"]) == 2
+    assert "zenoh.listen cannot be overridden" in capsys.readouterr().err

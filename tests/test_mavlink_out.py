@@ -8,7 +8,7 @@ import pytest
 from onboard.config import FORWARD_CAMERA_T_BODY_CAM, MavlinkConfig
 from onboard.geometry.se3 import make_pose, quat_to_rot, so3_exp
 from onboard.runtime.mavlink_out import (FrdConverter, MavlinkSender, mavlink_quality, pose_covariance,
-                                         quaternion_to_euler)
+                                         quaternion_to_euler, tilt)
 from tools.mavlink_listener import MavlinkListener
 
 T_BODY_CAM = np.array(FORWARD_CAMERA_T_BODY_CAM)
@@ -93,7 +93,8 @@ def test_odometry_reaches_a_pymavlink_receiver_over_udp():
     assert len(odo) == 5 and all(m["mavlink_version"] == 2 for m in odo)
     last = odo[-1]
     assert last["frame_id"] == 20 and last["child_frame_id"] == 12  # LOCAL_FRD, BODY_FRD
-    assert last["x"] == pytest.approx(0.4) and last["vx"] == pytest.approx(1.0)
+    assert last["x"] == pytest.approx(0.4) and last["vx"] == pytest.approx(1.0)  # a straight line: the fit's slope
+    assert 0 < last["velocity_covariance"][0] < 1
     assert last["quality"] == 80 and last["reset_counter"] == 2 and last["estimator_type"] == 2
     assert last["time_usec"] == 400_000
     assert np.linalg.norm(last["q"]) == pytest.approx(1.0)
@@ -139,3 +140,106 @@ def test_odometry_goes_out_on_a_serial_line():
         os.close(slave)
     assert len(got) == 2
     assert got[1].x == pytest.approx(0.2) and got[1].quality == 90 and got[1].reset_counter == 1
+
+
+# -- the gravity-aligned local frame ---------------------------------------------------------------
+MOUNT = np.array(make_pose(tilt(math.radians(3.0), math.radians(-19.0)), [0.1, 0.0, 0.05]) @ T_BODY_CAM)
+"""A camera pitched 19 degrees down and rolled 3 degrees in the body, 10 cm ahead and 5 cm below its origin."""
+
+
+def _camera_poses(body_poses_local, mount):
+    """Camera poses in the odometry's world (its first camera frame) for body poses in the true local FRD frame."""
+    first = body_poses_local[0] @ mount
+    return [np.linalg.inv(first) @ B @ mount for B in body_poses_local]
+
+
+def test_the_local_frame_is_gravity_aligned_for_a_tilted_rolled_camera():
+    yaw = tilt(0, 0, math.radians(40))
+    bodies = [np.eye(4), make_pose(yaw, [1.0, 0.5, 0.8])]  # level at start, then forward, right and 0.8 m down
+    frd = FrdConverter(MOUNT)
+    sent = [frd.convert(i * 100_000_000, T) for i, T in enumerate(_camera_poses(bodies, MOUNT))]
+    np.testing.assert_allclose(sent[1].position, [1.0, 0.5, 0.8], atol=1e-9)  # z is along gravity
+    np.testing.assert_allclose(quat_to_rot(sent[1].quaternion), yaw, atol=1e-9)
+    # the old way: a camera taken as looking straight ahead puts every pose in a frame tilted by 19 degrees
+    wrong = FrdConverter(T_BODY_CAM)
+    off = [wrong.convert(i * 100_000_000, T) for i, T in enumerate(_camera_poses(bodies, MOUNT))]
+    assert abs(off[1].position[2] - 0.8) > 0.2
+
+
+def test_the_autopilots_attitude_levels_a_tilted_start_and_a_reinitialisation_realigns():
+    start = make_pose(tilt(math.radians(5.0), math.radians(-4.0), 0.0), [0, 0, 0])  # parked on a slope
+    bodies = [start, make_pose(tilt(0, 0, 0.3), [2.0, 0.0, 1.0])]
+    frd = FrdConverter(MOUNT)
+    frd.align(math.radians(5.0), math.radians(-4.0))  # the autopilot's ATTITUDE at start
+    cams = _camera_poses(bodies, MOUNT)
+    first = frd.convert(0, cams[0])
+    np.testing.assert_allclose(quat_to_rot(first.quaternion), start[:3, :3], atol=1e-9)
+    np.testing.assert_allclose(frd.convert(100_000_000, cams[1]).position, [2.0, 0.0, 1.0], atol=1e-9)
+    assert frd.alignment == "the autopilot's attitude"
+    # the odometry re-initialised with its attitude 2 degrees off: the next attitude re-aligns, position and yaw kept
+    drifted = cams[1] @ make_pose(so3_exp([math.radians(2.0), 0, 0]), [0, 0, 0])
+    before = frd.convert(200_000_000, drifted)
+    frd.reset()
+    frd.align(0.0, 0.0)  # the autopilot says: level
+    after = frd.convert(300_000_000, drifted)
+    roll, pitch, yaw = quaternion_to_euler(after.quaternion)
+    assert abs(roll) < 1e-9 and abs(pitch) < 1e-9
+    assert yaw == pytest.approx(quaternion_to_euler(before.quaternion)[2], abs=1e-9)
+    np.testing.assert_allclose(after.position, before.position, atol=1e-9)
+
+
+def test_the_velocity_fit_beats_the_two_pose_difference_on_a_simulated_flight():
+    from onboard.config import load_config
+    from tools.sim.trajectories import simulated_trajectory
+
+    from .conftest import REPO
+
+    stamps, poses, _ = simulated_trajectory(load_config(REPO / "configs" / "sim_indoor.yaml",
+                                                        ["sim.trajectory.num_frames=600"]))
+    rng = np.random.default_rng(0)
+    noisy = poses.copy()
+    noisy[:, :3, 3] += rng.normal(0, 0.005, (len(poses), 3))  # 5 mm of pose jitter, as the odometry has
+    t = (stamps - stamps[0]) / 1e9
+    truth = np.gradient(poses[:, :3, 3], t, axis=0)  # world frame
+    errors = {}
+    for window in (0.0, 0.4):
+        frd = FrdConverter(np.eye(4), window, position_sigma_m=0.005)
+        err, sig = [], []
+        for i, (s, T) in enumerate(zip(stamps, noisy)):
+            b = frd.convert(int(s), T)
+            if i >= 10:
+                R_local_body = quat_to_rot(b.quaternion)
+                v_world = poses[0][:3, :3] @ R_local_body @ b.velocity  # local = the first camera frame here
+                err.append(np.linalg.norm(v_world - truth[i]))
+                sig.append(b.velocity_sigma)
+        errors[window] = float(np.sqrt(np.mean(np.square(err))))
+        assert np.isfinite(sig).all()
+    # V1_02 is an agile flight: the fit trades noise for lag (0.2 s: as noisy as the difference, 0.8 s: lagging)
+    assert errors[0.4] < 0.13 and errors[0.4] < errors[0.0] / 2, errors
+
+
+def test_quality_never_reads_as_unknown():
+    assert mavlink_quality(0.0) == 1 and mavlink_quality(0.004) == 1 and mavlink_quality(1.0) == 100
+    assert mavlink_quality(-1.0) == -1
+
+
+def test_the_sender_takes_the_attitude_from_the_autopilot_over_udp():
+    from .autopilot_peer import FakeAutopilot
+
+    peer = FakeAutopilot(14671, fuses=True, roll_deg=6.0, pitch_deg=-2.0)
+    sender = MavlinkSender(MavlinkConfig(connection="udpout:127.0.0.1:14671", set_origin=[47.4, 8.5, 400.0]),
+                           T_BODY_CAM)
+    try:
+        deadline = time.time() + 5
+        while sender.link.fresh_attitude() is None and time.time() < deadline:
+            sender.heartbeat(now=time.monotonic() * 10)
+            time.sleep(0.05)
+        body = sender.send_pose(0, np.eye(4), 1.0, 0)
+        roll, pitch, _ = quaternion_to_euler(body.quaternion)
+        assert roll == pytest.approx(math.radians(6.0), abs=1e-6) and pitch == pytest.approx(math.radians(-2.0), abs=1e-6)
+        time.sleep(0.3)
+        assert peer.origin == pytest.approx((47.4, 8.5, 400.0), abs=1e-6)
+        assert 30 in peer.interval_requests  # ATTITUDE asked for
+    finally:
+        sender.close()
+        peer.close()

@@ -1,4 +1,5 @@
-"""``lsg``: the project's command line (simulate, convert, replay, evaluate, odometry, onboard, offboard, main)."""
+"""``lsg``: the project's command line (simulate, convert, replay, evaluate, odometry, onboard, offboard, autopilot,
+main)."""
 from __future__ import annotations
 
 import argparse
@@ -121,6 +122,15 @@ def _cmd_odometry(a) -> int:
     return 0
 
 
+def refuse_overridden(overrides: list[str], keys: dict[str, str]) -> None:
+    """ValueError naming the key when an override sets one of ``keys`` (key -> why the command cannot honour it)."""
+    for o in overrides:
+        key = o.partition("=")[0].strip()
+        for refused, why in keys.items():
+            if key == refused or key.startswith(refused + ".") or refused.startswith(key + "."):
+                raise ValueError(f"override {o!r}: {refused} {why}")
+
+
 def _cmd_onboard(a) -> int:
     """The onboard process until SIGINT / SIGTERM; a status line every ``--print-every`` seconds."""
     import signal
@@ -130,6 +140,9 @@ def _cmd_onboard(a) -> int:
     from onboard.pipeline import SlamEstimator
     from onboard.runtime.process import OnboardProcess
 
+    refuse_overridden(a.overrides, {k: f"is given by {opt} too: use one of them" for k, opt in
+                                    (("zenoh.listen", "--listen"), ("zenoh.connect", "--connect"),
+                                     ("mavlink.connection", "--mavlink")) if getattr(a, opt[2:])})
     overrides = list(a.overrides)
     overrides += [f"zenoh.listen={json.dumps(a.listen)}"] if a.listen else []
     overrides += [f"zenoh.connect={json.dumps(a.connect)}"] if a.connect else []
@@ -207,11 +220,29 @@ def _cmd_offboard_check(a) -> int:
     return 0
 
 
+def _cmd_autopilot_check(a) -> int:
+    """Wait for the autopilot, send it poses for a few seconds, report whether its EKF fuses them."""
+    from onboard.config import load_config
+    from tools.autopilot_check import check
+
+    refuse_overridden(a.overrides, {"mavlink.connection": "is given by --connect too: use one of them"})
+    cfg = load_config(a.config, [*a.overrides, f"mavlink.connection={a.connect}"])
+    result = check(cfg, a.seconds, a.flight, a.timeout, progress=lambda m: print(f"autopilot check: {m}", flush=True))
+    for line in result.report():
+        print(f"autopilot check: {line}")
+    return 0 if result.fused else 2 if result.heartbeat is None else 1
+
+
 def _cmd_main(a) -> int:
     """The main job: simulated flight -> Zenoh -> onboard process -> MAVLink -> evaluation (tools/main_job.py)."""
     from onboard.config import load_config
     from tools.main_job import format_main_summary, run_main_job
 
+    refuse_overridden(a.overrides, {
+        "mavlink.connection": "cannot be overridden in lsg main: it sends the poses to its own stand-in autopilot "
+                              "(udpin:127.0.0.1:14550); fly your own with lsg replay + lsg onboard --mavlink",
+        "zenoh.listen": "cannot be overridden in lsg main: it links its own processes on tcp/127.0.0.1:7447",
+        "zenoh.connect": "cannot be overridden in lsg main: it links its own processes on tcp/127.0.0.1:7447"})
     cfg = load_config(a.config, a.overrides)
     if cfg.sim is None:
         raise ValueError(f"{a.config} has no sim: section; the main job needs a simulator config")
@@ -314,6 +345,19 @@ def build_parser() -> argparse.ArgumentParser:
     gc = gsub.add_parser("check", help="validate a flight folder (every checksum, count and shape) and list it")
     gc.add_argument("flight_dir")
     gc.set_defaults(func=_cmd_offboard_check)
+
+    ap = sub.add_parser("autopilot", help="the link to the autopilot")
+    apsub = ap.add_subparsers(dest="autopilot_command", required=True)
+    ac = apsub.add_parser("check", help="send poses to the autopilot for a few seconds and report whether its EKF "
+                                        "fuses them (exit 0 fused, 1 not fused, 2 no autopilot)")
+    ac.add_argument("--connect", required=True, help="pymavlink connection, e.g. /dev/ttyTHS1,921600 or "
+                                                     "udpout:127.0.0.1:14550")
+    ac.add_argument("--config", default=str(DEFAULT_SIM_CONFIG), help="rig (mounting) and mavlink settings")
+    ac.add_argument("--seconds", type=float, default=10.0, help="how long to send poses")
+    ac.add_argument("--flight", help="an .mcap log whose ground-truth poses are sent (default: a stationary pose)")
+    ac.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for the autopilot's HEARTBEAT")
+    ac.add_argument("overrides", nargs="*", metavar="key.sub=value")
+    ac.set_defaults(func=_cmd_autopilot_check)
 
     m = sub.add_parser("main", help="the main job (see README)")
     m.add_argument("--config", default=str(DEFAULT_SIM_CONFIG))

@@ -401,7 +401,9 @@ class OnboardProcess:
             "upload": None if self.uploader is None else self.uploader.status(),
             "zenoh_threads": zenoh_thread_policies(),
             "mavlink": {"connection": self.cfg.mavlink.connection, "sent": self.mavlink.sent,
-                        "errors": self.mavlink.errors, "last_error": self.mavlink.last_error},
+                        "errors": self.mavlink.errors, "last_error": self.mavlink.last_error,
+                        "autopilot_seen": self.mavlink.link is not None and self.mavlink.link.heartbeat is not None,
+                        "local_frame": self.mavlink.frd.alignment},
         }
 
     def _update_degraded(self) -> None:
