@@ -317,6 +317,9 @@ class MavlinkConfig(_Section):
                               "EKF2_EV_DELAY goes up to 300 ms; a late pose would be fused as if it were fresh")
     velocity_window_s: float = Field(default=0.4, ge=0, description="velocity: a fit over the poses of this window "
                                      "(quadratic; 0: the difference of the last two poses)")
+    velocity_sigma_mps: float = Field(default=0.08, ge=0, description="the velocity fit's own error in agile flight "
+                                      "(its lag), added in quadrature to what its residuals say (python -m "
+                                      "tools.bench.autopilot: 0.085 m/s RMS on the main job's flight)")
     attitude_from_autopilot: bool = Field(default=True, description="tilt the local FRD frame by the autopilot's "
                                           "ATTITUDE on the same link (at start and at re-initialisations); without "
                                           "one the vehicle is taken as level at the first pose")

@@ -213,7 +213,7 @@ def test_the_velocity_fit_beats_the_two_pose_difference_on_a_simulated_flight():
                 err.append(np.linalg.norm(v_world - truth[i]))
                 sig.append(b.velocity_sigma)
         errors[window] = float(np.sqrt(np.mean(np.square(err))))
-        assert np.isfinite(sig).all()
+        assert 0.5 < np.median(sig) / errors[window] < 2.5, (window, np.median(sig), errors[window])  # it says how good
     # V1_02 is an agile flight: the fit trades noise for lag (0.2 s: as noisy as the difference, 0.8 s: lagging)
     assert errors[0.4] < 0.13 and errors[0.4] < errors[0.0] / 2, errors
 

@@ -11,8 +11,9 @@ heading kept. Positions and the attitude quaternion are the body's in the local 
 angular rates are in the body frame.
 
 Velocity: a least-squares fit over the poses of the last ``mavlink.velocity_window_s`` (quadratic
-from 4 poses, linear from 3), its derivative at the newest pose, with the variance the fit's
-residuals give; two poses: their difference, with the pose sigmas' variance.
+from 4 poses, linear from 3), its derivative at the newest pose; its sigma: what the fit's residuals
+give and ``mavlink.velocity_sigma_mps`` (the fit's lag in agile flight) in quadrature. Two poses:
+their difference, with the pose sigmas' variance.
 
 Quality: the estimator's [0, 1] as 1-100 (never 0, MAVLink's "unknown"), -1 when tracking is lost
 (the pose is then a guess and its covariance unknown: NaN first element, as MAVLink specifies).
@@ -87,28 +88,32 @@ def tilt(roll: float, pitch: float, yaw: float = 0.0) -> np.ndarray:
 
 def velocity_fit(t: np.ndarray, p: np.ndarray, position_sigma_m: float) -> tuple[np.ndarray, float]:
     """Velocity (3,) at the last of the times ``t`` (N,) s of positions ``p`` (N, 3) and its per-axis sigma: a
-    quadratic fit from 4 points, linear from 3, the difference of 2. The sigma propagates the position noise through
-    the fit, the noise taken from the residuals but never below ``position_sigma_m``."""
+    quadratic fit from 4 points, linear from 3, with the sigma its residuals give (the poses' noise through the
+    fit); the difference of 2, with the sigma ``position_sigma_m`` on both gives."""
+    if len(t) == 2:
+        return (p[1] - p[0]) / (t[1] - t[0]), math.sqrt(2) * position_sigma_m / (t[1] - t[0])
     tt = t - t[-1]
     degree = 2 if len(t) >= 4 else 1
     A = np.vander(tt, degree + 1)  # columns t^degree ... t^0: the derivative at 0 is the t^1 coefficient
     coef, *_ = np.linalg.lstsq(A, p, rcond=None)
     dof = len(t) - (degree + 1)
-    s2 = float(((p - A @ coef) ** 2).sum() / (3 * dof)) if dof > 0 else 0.0
-    var = max(s2, position_sigma_m ** 2) * float(np.linalg.inv(A.T @ A)[degree - 1, degree - 1])
-    return coef[degree - 1], math.sqrt(var)
+    s2 = float(((p - A @ coef) ** 2).sum() / (3 * dof)) if dof > 0 else position_sigma_m ** 2
+    return coef[degree - 1], math.sqrt(s2 * float(np.linalg.inv(A.T @ A)[degree - 1, degree - 1]))
 
 
 class FrdConverter:
     """Camera poses T_world_cam (OpenCV axes) -> body poses in the gravity-aligned local FRD frame (see the module
     docstring). velocity_window_s: the velocity fit's window (0: the difference of the last two poses)."""
 
-    def __init__(self, T_body_cam: np.ndarray, velocity_window_s: float = 0.4, position_sigma_m: float = 0.02) -> None:
-        """position_sigma_m: the poses' noise, the least the velocity's sigma is propagated from."""
+    def __init__(self, T_body_cam: np.ndarray, velocity_window_s: float = 0.4, position_sigma_m: float = 0.02,
+                 velocity_sigma_mps: float = 0.08) -> None:
+        """position_sigma_m: the poses' sigma (the two-pose difference's); velocity_sigma_mps: the fit's own error in
+        agile flight (its lag), added in quadrature to what its residuals say."""
         self.T_body_cam = np.asarray(T_body_cam, dtype=np.float64)
         self.T_cam_body = inverse(self.T_body_cam)
         self.velocity_window_s = velocity_window_s
         self.position_sigma_m = position_sigma_m
+        self.velocity_sigma_mps = velocity_sigma_mps
         self._T_local_world: Optional[np.ndarray] = None
         self._history: collections.deque = collections.deque()  # (t_s, p_local (3,))
         self._previous: Optional[tuple[int, np.ndarray]] = None  # (stamp_ns, T_local_body)
@@ -160,6 +165,8 @@ class FrdConverter:
         if len(self._history) >= 2:
             times = np.array([h[0] for h in self._history])
             v_local, sigma = velocity_fit(times, np.array([h[1] for h in self._history]), self.position_sigma_m)
+            if len(times) > 2:
+                sigma = math.hypot(sigma, self.velocity_sigma_mps)
             velocity = R.T @ v_local
         if self._previous is not None and stamp_ns > self._previous[0]:
             dt = (stamp_ns - self._previous[0]) / 1e9
@@ -249,7 +256,7 @@ class MavlinkSender:
                                                          source_component=cfg.component_id, dialect="ardupilotmega")
         except Exception as e:  # pymavlink raises OSError, SerialException or ValueError by transport
             raise ValueError(f"cannot open MAVLink connection {cfg.connection!r}: {e}") from None
-        self.frd = FrdConverter(T_body_cam, cfg.velocity_window_s, cfg.position_sigma_m)
+        self.frd = FrdConverter(T_body_cam, cfg.velocity_window_s, cfg.position_sigma_m, cfg.velocity_sigma_mps)
         self.sent = 0
         self.errors = 0
         self.last_error = ""
@@ -318,9 +325,8 @@ class MavlinkSender:
         return body
 
     def _velocity_covariance(self, body: BodyOdometry, quality: float) -> list[float]:
-        """Velocity variance from its fit (the residuals say how noisy the poses are: no quality scaling), angular
-        rates' from the rotation sigma over the fit's time scale, grown as the quality falls; NaN-first when
-        unknown."""
+        """Velocity variance from its fit (its residuals and its lag: no quality scaling), angular rates' from the
+        rotation sigma over the fit's time scale, grown as the quality falls; NaN-first when unknown."""
         if quality < 0 or np.isnan(body.velocity).any() or not math.isfinite(body.velocity_sigma):
             return [math.nan] + [0.0] * 20
         per_second = body.velocity_sigma / self.cfg.position_sigma_m  # how the fit turns pose noise into a rate
