@@ -27,7 +27,7 @@ def scene():
 
 
 def test_tracking_reduces_a_drifted_odometry_error_and_the_next_prior_follows(scene):
-    slam = GaussianSlam(_cfg("mapping.iterations=200"), CAMERA, None)  # a map fitted well: see the README on bias
+    slam = GaussianSlam(_cfg("mapping.iterations=200"), CAMERA, None)  # a map fitted well (tools/bench/README.md)
     truth = [pose(0.0), pose(0.05, 0, 0.05, 0, 1, 0), pose(0.1, 0, 0.1, 0, 2, 0)]
     drift = pose(0.02, -0.015, 0.01, 0.3, -0.3, 0.2)  # what the odometry got wrong from the second keyframe on
     first = slam.process(rendered_record(scene, truth[0], 0))
@@ -37,7 +37,7 @@ def test_tracking_reduces_a_drifted_odometry_error_and_the_next_prior_follows(sc
     assert second.tracked
     before = np.linalg.norm((inverse(truth[1]) @ odometry)[:3, 3])
     after = np.linalg.norm((inverse(truth[1]) @ second.T_world_cam)[:3, 3])
-    # a map fitted to one view pulls the color minimum off the truth (the README's "Gaussian map" section): the
+    # a map fitted to one view pulls the color minimum off the truth (tools/bench/README.md, Gaussian map): the
     # correction is partial here; on the known map (test_gs_tracker) tracking converges to under 5 mm
     assert after < before, (before, after)
     # the third keyframe's prior: the second's tracked pose moved by the odometry's motion between them

@@ -3,7 +3,7 @@
 On a companion computer with few cores the estimator keeps every core busy. A thread that wakes to
 move a frame (Zenoh's network threads, the camera driver's publishing thread) then waits for a core:
 the fair scheduler lets the running compute thread finish its slice, and with a 250 Hz tick that is
-up to 4-5 ms (seen in ``sched_switch`` traces on this project's 2-core machine; README, onboard
+up to 4-5 ms (seen in ``sched_switch`` traces on this project's 2-core machine; tools/bench/README.md, onboard
 runtime). A ``SCHED_FIFO`` thread preempts fair-class threads at once. These threads move bytes
 and block again, so their priority costs the estimator next to nothing.
 
