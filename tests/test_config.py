@@ -81,3 +81,12 @@ def test_non_rigid_extrinsic_rejected(tmp_path):
     p = _write(tmp_path, RIG.replace("}", ", T_body_cam: [[2,0,0,0],[0,1,0,0],[0,0,1,0],[0,0,0,1]]}"))
     with pytest.raises(ConfigError, match="rig.T_body_cam"):
         load_config(p)
+
+
+def test_numbers_in_exponent_notation_are_numbers(tmp_path):
+    cfg = load_config(REPO / "configs" / "sim_indoor.yaml", ["stereo.max_depth_m=1e2", "mapping.lr_means=2E-4"])
+    assert cfg.stereo.max_depth_m == 100.0 and cfg.mapping.lr_means == 2e-4
+    (tmp_path / "c.yaml").write_text("extends: " + str(REPO / "configs" / "sim_indoor.yaml") +
+                                     "\nmapping:\n  lr_colors: 5e-3\n  iterations: 30\nrig:\n  name: 1e3x\n")
+    c = load_config(tmp_path / "c.yaml")
+    assert c.mapping.lr_colors == 5e-3 and c.mapping.iterations == 30 and c.rig.name == "1e3x"

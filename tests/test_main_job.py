@@ -36,3 +36,19 @@ def test_main_job_runs_end_to_end_and_reports(tmp_path, capsys):
     # a second run reuses the rendered flight
     assert main(["main", "--config", str(REPO / "configs" / "sim_indoor.yaml"), "--out", str(out), *SMALL]) == 0
     assert "reused" in capsys.readouterr().out
+
+
+def test_an_onboard_process_that_dies_at_start_is_reported_at_once(tmp_path):
+    import time
+
+    import pytest
+
+    from tools.main_job import OnboardSubprocess
+
+    onboard = OnboardSubprocess(str(REPO / "configs" / "sim_indoor.yaml"),
+                                ["gs.enabled=false", f"features.models_dir={tmp_path / 'no-models'}"],
+                                tmp_path / "onboard.mcap", "udpout:127.0.0.1:14598", "tcp/127.0.0.1:17498", echo=False)
+    t = time.monotonic()
+    with pytest.raises(RuntimeError, match=r"did not start \(exit code [1-9]"):
+        onboard.wait_ready(120)
+    assert time.monotonic() - t < 30  # not the whole 120 s

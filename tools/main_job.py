@@ -91,9 +91,16 @@ class OnboardSubprocess:
                 print(f"      | {line}", flush=True)
 
     def wait_ready(self, timeout: float) -> None:
-        if not self.ready.wait(timeout) or self.proc.poll() is not None:
+        """Until its "ready" line; RuntimeError with its last lines at once if it exits first, or after ``timeout``."""
+        deadline = time.monotonic() + timeout
+        while not self.ready.wait(0.2):
+            if self.proc.poll() is not None or time.monotonic() > deadline:
+                break
+        if not self.ready.is_set() or self.proc.poll() is not None:
             self.proc.kill()
-            raise RuntimeError("the onboard process did not start:\n" + "\n".join(self.lines[-20:]))
+            self._reader.join(5)  # the lines it printed before it died
+            code = self.proc.wait()
+            raise RuntimeError(f"the onboard process did not start (exit code {code}):\n" + "\n".join(self.lines[-20:]))
 
     def terminate(self, timeout: float = 150.0) -> dict:
         self.proc.send_signal(signal.SIGTERM)
