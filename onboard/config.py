@@ -337,6 +337,18 @@ class MavlinkConfig(_Section):
         return v
 
 
+class ViewerConfig(_Section):
+    """A live view in Foxglove (onboard/runtime/live_view.py), off the frame path."""
+
+    foxglove: bool = Field(default=False, description="serve a Foxglove WebSocket from the onboard process")
+    host: str = Field(default="127.0.0.1", description="where it listens (0.0.0.0: every interface)")
+    port: int = Field(default=8765, ge=0, le=65535, description="0: any free port")
+    hz: float = Field(default=10.0, gt=0, le=100, description="pose and status updates per second")
+    image_hz: float = Field(default=2.0, gt=0, le=30, description="left images per second")
+    image_scale: float = Field(default=0.5, gt=0, le=1, description="the image's size sent")
+    trajectory_poses: int = Field(default=2000, ge=2, description="poses kept in /slam/trajectory")
+
+
 class RuntimeConfig(_Section):
     """The onboard process (onboard/runtime/process.py)."""
 
@@ -413,6 +425,7 @@ class Config(_Section):
     zenoh: ZenohConfig = ZenohConfig()
     mavlink: MavlinkConfig = MavlinkConfig()
     runtime: RuntimeConfig = RuntimeConfig()
+    viewer: ViewerConfig = ViewerConfig()
     sim: Optional[SimConfig] = None
     source: Optional[str] = None
 

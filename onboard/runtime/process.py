@@ -22,7 +22,8 @@ Threads, so that receiving never waits for compute:
 - The recorder thread writes the flight log and sends HEARTBEAT; the status (counters, tracking
   state, latency) goes out at ``runtime.status_hz``.
 - With a flight folder and ``store.upload``, the closed submaps are announced and served to the
-  ground from a thread of lower priority (``upload.py``).
+  ground from a thread of lower priority (``upload.py``); with ``viewer.foxglove`` a Foxglove
+  WebSocket shows the image, pose, trajectory, status and map from another (``live_view.py``).
 
 ``stop()`` (SIGINT / SIGTERM in ``lsg onboard``) finishes the frame in work, closes the log and
 the connections. Nothing a peer sends or fails to send stops the process.
@@ -52,6 +53,7 @@ from .mavlink_out import BodyOdometry, MavlinkSender, mavlink_quality
 from .messages import FrameSizeError, MessageError, PoseMessage, decode_frame, encode_pose, encode_status
 from .realtime import RealtimeSection, promote_zenoh_threads, zenoh_thread_policies
 from .transport import keys, open_session
+from .live_view import LiveView
 from .upload import SubmapUploader
 
 
@@ -172,6 +174,7 @@ class OnboardProcess:
         self._status_pub = self.session.declare_publisher(self.keys["status"])
         self.uploader = SubmapUploader(self.session, cfg.zenoh.prefix, flight_dir, cfg.store) \
             if flight_dir is not None and cfg.store.upload else None
+        self.view = LiveView(cfg.viewer, flight_dir) if cfg.viewer.foxglove else None
 
     # -- life cycle ---------------------------------------------------------------------------
     def start(self) -> "OnboardProcess":
@@ -204,6 +207,8 @@ class OnboardProcess:
         self.estimator.close()
         if self.uploader is not None:
             self.uploader.close(self.cfg.store.upload_linger_s)
+        if self.view is not None:
+            self.view.close()
         self._drain.set()
         self._threads["recorder"].join(timeout)
         final = self.status()
@@ -285,6 +290,8 @@ class OnboardProcess:
         self._age.append(age_s)
         self._age_max_s = max(self._age_max_s, age_s)
         self._outbox.put(("pose", t, result, body, age_s))
+        if self.view is not None:
+            self.view.offer(frame.stamp_ns, frame.left, result.T_world_cam)
 
     def _image_time_ns(self, stamp_ns: int, received_ns: int) -> int:
         """When the frame's image was taken, on this computer's wall clock: its stamp when the camera stamps on this
@@ -348,7 +355,10 @@ class OnboardProcess:
                 refused = promote_zenoh_threads(priority)  # Zenoh adds threads as it goes, some from normal ones
             self._watch_estimator()
             self._update_degraded()
-            self._outbox.put(("status", self.status()))
+            status = self.status()
+            self._outbox.put(("status", status))
+            if self.view is not None:
+                self.view.offer_status(status)
 
     def _watch_estimator(self) -> None:
         """Restart the estimator thread if it died (counted); past ``runtime.max_restarts`` set :attr:`failed`."""

@@ -17,6 +17,9 @@ process (so that its CPU use is measured alone).
 2. The transport alone: 600 frames at 10 Hz, 640x480 with a pass-through estimator (identity pose, no
    compute): latency, and the CPU time of the onboard side.
 
+With ``viewer.foxglove=true`` the onboard process serves the live view and a Foxglove client in this process
+subscribes to every topic for the whole run (the frame path's latency with the view on against off).
+
     python -m tools.bench.runtime [--frames N] [key.sub=value ...]
 """
 from __future__ import annotations
@@ -28,6 +31,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -93,6 +97,7 @@ def _run(cfg, estimator, tmp: Path, name: str, flight: Path):
     listener = _child(["tools.mavlink_listener", f"udpin:127.0.0.1:{MAVLINK}", "--out", str(received),
                        "--realtime-priority", priority], "listening")
     process = OnboardProcess(cfg, estimator, log_path=log).start()
+    viewer = FoxgloveClient(process.view.port) if process.view is not None else None
     cpu0 = resource.getrusage(resource.RUSAGE_SELF)
     t0 = time.perf_counter()
     try:
@@ -107,12 +112,47 @@ def _run(cfg, estimator, tmp: Path, name: str, flight: Path):
         wall = time.perf_counter() - t0
         cpu1 = resource.getrusage(resource.RUSAGE_SELF)
         final = process.stop()
+        if viewer is not None:
+            print(f"  foxglove client received {viewer.stop()} messages", flush=True)
         listener.send_signal(signal.SIGTERM)
         listener.communicate(timeout=10)
     cpu = (cpu1.ru_utime - cpu0.ru_utime) + (cpu1.ru_stime - cpu0.ru_stime)
     odometry = [m for m in _jsonl(received) if m["mavpackettype"] == "ODOMETRY"]
     sent = {r["stamp_ns"] // 1000: r["published_ns"] for r in _jsonl(published)}
     return final, log, odometry, sent, cpu, wall
+
+
+class FoxgloveClient:
+    """A Foxglove WebSocket client in a thread that subscribes to every channel and reads all it gets (the live view
+    under load, as a team watching the flight would load it)."""
+
+    def __init__(self, port: int) -> None:
+        self.messages = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, args=(port,), daemon=True)
+        self._thread.start()
+
+    def _run(self, port: int) -> None:
+        from websockets.sync.client import connect
+
+        with connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"], open_timeout=10) as ws:
+            while not self._stop.is_set():
+                try:
+                    m = ws.recv(timeout=0.5)
+                except TimeoutError:
+                    continue
+                if isinstance(m, str):
+                    d = json.loads(m)
+                    if d.get("op") == "advertise":
+                        ws.send(json.dumps({"op": "subscribe", "subscriptions": [
+                            {"id": 1000 + c["id"], "channelId": c["id"]} for c in d["channels"]]}))
+                else:
+                    self.messages += 1
+
+    def stop(self) -> int:
+        self._stop.set()
+        self._thread.join(5)
+        return self.messages
 
 
 WARMUP_FRAMES = 5  # the first frames after the Zenoh route opens (10-50 ms): reported apart from the percentiles
