@@ -437,19 +437,24 @@ class Config(_Section):
         return (Path(self.source).parent / path).resolve()
 
 
-class _Loader(yaml.SafeLoader):
-    """YAML's safe loader, reading ``1e9`` and ``-2E-3`` as numbers (YAML 1.1 takes them for strings without a dot),
-    as a user typing a number means one."""
+_EXPONENT_NUMBER = re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+$")
 
 
-_Loader.add_implicit_resolver(
-    "tag:yaml.org,2002:float",
-    re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+$"),
-    list("-+0123456789."))
+def _numbers(node: Any) -> Any:
+    """``node`` with every string written as an exponent number (``1e9``, ``-2E-3``: YAML 1.1 reads them as strings
+    without a dot) made a float, as a user typing a number means one."""
+    if isinstance(node, dict):
+        return {k: _numbers(v) for k, v in node.items()}
+    if isinstance(node, list):
+        return [_numbers(v) for v in node]
+    if isinstance(node, str) and _EXPONENT_NUMBER.match(node):
+        return float(node.replace("_", ""))
+    return node
 
 
 def _yaml(text: str) -> Any:
-    return yaml.load(text, Loader=_Loader)  # noqa: S506 - a SafeLoader subclass: no arbitrary objects
+    """YAML through ``yaml.safe_load`` (plain data only), exponent numbers made floats."""
+    return _numbers(yaml.safe_load(text))
 
 
 def _read_yaml(path: Path) -> dict[str, Any]:

@@ -61,6 +61,16 @@ def render_or_reuse(cfg: Config, log: Path, progress: Callable) -> str:
     return f"rendered {summary['frames']} frames at {summary['fps']:.1f} frames/s"
 
 
+class SilentProgress:
+    """A progress factory (and the progress it makes) that prints nothing: for benchmarks that print their own lines."""
+
+    def __init__(self, *_):
+        pass
+
+    def __call__(self, *_):
+        pass
+
+
 class OnboardSubprocess:
     """``lsg onboard`` as a child process, its output relayed with a prefix."""
 

@@ -28,20 +28,12 @@ from onboard.config import FORWARD_CAMERA_T_BODY_CAM, load_config
 from onboard.geometry.se3 import inverse, make_pose, quat_to_rot, rot_to_quat
 from onboard.io.mcap_log import read_ground_truth
 from onboard.runtime.mavlink_out import quaternion_to_euler, tilt
-from tools.main_job import fly_flight, render_or_reuse
+from tools.main_job import SilentProgress, fly_flight, render_or_reuse
 
 REPO = Path(__file__).resolve().parents[2]
 OUT = REPO / "runs" / "bench_autopilot"
 VARIANTS = {"before": [f"rig.T_body_cam={json.dumps(FORWARD_CAMERA_T_BODY_CAM)}", "mavlink.velocity_window_s=0"],
             "after": []}
-
-
-class _Silent:
-    def __init__(self, *_):
-        pass
-
-    def __call__(self, *_):
-        pass
 
 
 def true_local_bodies(log: Path, T_body_cam: np.ndarray, stamps_ns: np.ndarray) -> np.ndarray:
@@ -96,12 +88,13 @@ def main(argv: list[str] | None = None) -> None:
     cfg = load_config(config, a.overrides)
     OUT.mkdir(parents=True, exist_ok=True)
     log = OUT / "flight.mcap"
-    print(f"rendering / reusing: {render_or_reuse(cfg, log, _Silent)}", flush=True)
+    print(f"rendering / reusing: {render_or_reuse(cfg, log, SilentProgress)}", flush=True)
     rows = []
     for run in range(a.runs):
         for name, extra in VARIANTS.items():
             out = OUT / f"{name}_{run}"
-            fly_flight(load_config(config, [*a.overrides, *extra]), config, [*a.overrides, *extra], log, out, _Silent)
+            fly_flight(load_config(config, [*a.overrides, *extra]), config, [*a.overrides, *extra], log, out,
+                       SilentProgress)
             e = errors(out, log, cfg.rig.T_body_cam_matrix)
             rows.append(f"| {name} | {run + 1} | {e['poses']} | {e['horizontal_m']:.3f} m | {e['vertical_m']:.3f} m | "
                         f"{e['tilt_deg']:.2f} deg | {e['yaw_deg']:.2f} deg | {e['velocity_mps']:.3f} m/s "

@@ -25,22 +25,12 @@ import sys
 from pathlib import Path
 
 from onboard.config import load_config
-from tools.main_job import fly_flight, render_or_reuse
+from tools.main_job import SilentProgress, fly_flight, render_or_reuse
 
 REPO = Path(__file__).resolve().parents[2]
 FLIGHTS = {"indoor": "sim_indoor.yaml", "urban": "sim_urban.yaml"}
 ROWS = ("indoor-0", "indoor-1", "indoor-2", "urban-0", "urban-1")
 BUSY_LOOP = "while True: pass"
-
-
-class _Silent:
-    """Progress that prints nothing (the benchmark prints one line per run)."""
-
-    def __init__(self, *_):
-        pass
-
-    def __call__(self, *_):
-        pass
 
 
 def start_competitors(n: int) -> list[subprocess.Popen]:
@@ -60,14 +50,14 @@ def one_run(flight: str, competitors: int, overrides: list[str], out: Path) -> d
     cfg = load_config(config, overrides)
     log = REPO / "runs" / "bench_load" / f"{flight}.mcap"
     log.parent.mkdir(parents=True, exist_ok=True)
-    render_or_reuse(cfg, log, _Silent)
+    render_or_reuse(cfg, log, SilentProgress)
     procs = start_competitors(competitors)
     try:
         import contextlib
         import io
 
         with contextlib.redirect_stdout(io.StringIO()):  # the main job's step lines and the onboard output
-            return fly_flight(cfg, config, overrides, log, out, _Silent)
+            return fly_flight(cfg, config, overrides, log, out, SilentProgress)
     finally:
         stop_competitors(procs)
 

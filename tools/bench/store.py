@@ -34,7 +34,7 @@ import numpy as np
 from onboard.config import ZenohConfig, load_config
 from onboard.io.mcap_log import read_ground_truth
 from onboard.submap.format import FlightFormatError, read_flight, read_submap, validate_flight
-from tools.main_job import ZENOH_ENDPOINT, OnboardSubprocess, fly_flight, render_or_reuse
+from tools.main_job import ZENOH_ENDPOINT, OnboardSubprocess, SilentProgress, fly_flight, render_or_reuse
 
 REPO = Path(__file__).resolve().parents[2]
 OUT = REPO / "runs" / "bench_store"
@@ -42,14 +42,6 @@ SMALL = {"urban": ["rig.width=320", "rig.height=240", "rig.fx=200.0", "rig.fy=20
                    "stereo.num_disparities=64"],
          "indoor": ["rig.width=320", "rig.height=240", "rig.fx=190.0", "rig.fy=190.0", "rig.cx=159.5",
                     "rig.cy=119.5", "stereo.num_disparities=64"]}
-
-
-class _Silent:
-    def __init__(self, *_):
-        pass
-
-    def __call__(self, *_):
-        pass
 
 
 def _rss_mb(pid: int) -> float:
@@ -166,10 +158,10 @@ def memory(frames: int, extra: list[str]) -> None:
     out = OUT / "memory"
     out.mkdir(parents=True, exist_ok=True)
     log = out / "flight.mcap"
-    print(f"rendering / reusing {frames} frames: {render_or_reuse(cfg, log, _Silent)}", flush=True)
+    print(f"rendering / reusing {frames} frames: {render_or_reuse(cfg, log, SilentProgress)}", flush=True)
     sampler = RssSampler(1.0)
     try:
-        summary = fly_flight(cfg, config, overrides, log, out, _Silent, zenoh_endpoint="tcp/127.0.0.1:7451")
+        summary = fly_flight(cfg, config, overrides, log, out, SilentProgress, zenoh_endpoint="tcp/127.0.0.1:7451")
     finally:
         samples = sampler.stop()
     wall, dist = _distance_at(out, log)
@@ -240,7 +232,7 @@ def crash(trials: int, seed: int, extra: list[str]) -> None:
     out = OUT / "crash"
     out.mkdir(parents=True, exist_ok=True)
     log = out / "flight.mcap"
-    print(f"rendering / reusing: {render_or_reuse(cfg, log, _Silent)}", flush=True)
+    print(f"rendering / reusing: {render_or_reuse(cfg, log, SilentProgress)}", flush=True)
     flight_dir = out / "flight"
     shutil.rmtree(flight_dir, ignore_errors=True)
     rng = random.Random(seed)
@@ -312,7 +304,7 @@ def latency(runs: int, extra: list[str]) -> None:
     out = OUT / "latency"
     out.mkdir(parents=True, exist_ok=True)
     log = out / "flight.mcap"
-    print(f"rendering / reusing: {render_or_reuse(cfg, log, _Silent)}", flush=True)
+    print(f"rendering / reusing: {render_or_reuse(cfg, log, SilentProgress)}", flush=True)
     rows = ["| run | ground fetching | poses received | latency p50 / p99 | pose age p99 | submaps | received | "
             "MB received |", "|---|---|---|---|---|---|---|---|"]
     results = {False: [], True: []}
@@ -326,7 +318,7 @@ def latency(runs: int, extra: list[str]) -> None:
                 receiver_thread = threading.Thread(target=receiver.run, kwargs={"retry_s": 0.5, "give_up_s": 60},
                                                    daemon=True)
                 receiver_thread.start()
-            s = fly_flight(cfg, config, overrides, log, out / f"run_{run}_{int(fetching)}", _Silent)
+            s = fly_flight(cfg, config, overrides, log, out / f"run_{run}_{int(fetching)}", SilentProgress)
             received = "-"
             if fetching:
                 receiver_thread.join(90)
