@@ -3,7 +3,7 @@ import pytest
 
 from onboard.config import PriorPoseConfig, StereoConfig
 from onboard.depth import SgbmStereo
-from onboard.frontend.prior_pose import estimate_prior_pose, register_depth, solve_pnp
+from onboard.frontend.prior_pose import PriorPose, better_prior, estimate_prior_pose, register_depth, solve_pnp
 from onboard.geometry.camera import PinholeIntrinsics
 from onboard.geometry.se3 import inverse, make_pose, rotation_angle_deg, so3_exp, transform_points
 from tools.sim.simulator import StereoSimulator
@@ -82,3 +82,16 @@ def test_few_pnp_inliers_fall_back_to_gicp(two_sim_frames):
     r = estimate_prior_pose(pts, uv, intr, f0.depth, f1.depth, cfg)
     assert r.method == "gicp"
     assert _pose_error(r.T_kf_cur, T_true)[0] < 0.005  # ground-truth depth: near exact
+
+
+def test_one_decision_keeps_the_better_estimate_and_never_an_unconverged_gicp():
+    cfg = PriorPoseConfig(min_inliers=30)
+    strong = PriorPose(np.eye(4), "pnp", 40, 0.2)
+    weak = PriorPose(np.eye(4), "pnp", 12, 0.1)
+    good_gicp = PriorPose(np.eye(4), "gicp", 900, 0.7)
+    failed_gicp = PriorPose(np.eye(4), "gicp", 50, 0.0)  # did not converge
+    assert better_prior(strong, good_gicp, cfg) is strong  # enough PnP inliers: PnP stands
+    assert better_prior(weak, good_gicp, cfg) is good_gicp
+    assert better_prior(weak, failed_gicp, cfg) is weak
+    assert better_prior(None, failed_gicp, cfg) is None
+    assert better_prior(PriorPose(np.eye(4), "pnp", 12, 0.8), good_gicp, cfg).method == "pnp"  # higher quality

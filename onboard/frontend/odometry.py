@@ -69,7 +69,8 @@ from .features import REPO_MODELS, AlikedExtractor, Features, LightGlueMatcher
 from .keyframe_record import KeyframeRecord
 from .klt import KltTracker
 from .orb_matching import OrbMatcher
-from .prior_pose import PriorPose, register_depth, solve_pnp
+from .prior_pose import PriorPose, better_prior, register_depth, solve_pnp
+from .relative_pose import relative_pose
 from .sparse_stereo import STEREO_KLT, sparse_stereo_depth
 
 
@@ -417,12 +418,11 @@ class StereoOdometry:
             candidates.append((klt_pose, klt))  # PnP on few points beats GICP along a street (GICP slides)
         if lg is not None and lg.inliers >= 12:
             candidates.append((kf.T_world_cam @ lg.T_kf_cur, lg))
-        gicp = self._timed("gicp", register_depth, kf.depth, depth, self.intrinsics, inverse(kf.T_world_cam) @ guess,
-                           self.cfg.prior_pose) if not candidates else None
-        if gicp is not None:
-            candidates.append((kf.T_world_cam @ gicp.T_kf_cur, gicp))
-        if lg is not None:
-            candidates.append((kf.T_world_cam @ lg.T_kf_cur, lg))
+        if not candidates:  # the weak LightGlue pose or GICP of the depth, whichever is better (one decision)
+            gicp = self._timed("gicp", register_depth, kf.depth, depth, self.intrinsics,
+                               inverse(kf.T_world_cam) @ guess, self.cfg.prior_pose)
+            best = better_prior(lg, gicp, self.cfg.prior_pose)
+            candidates += [(kf.T_world_cam @ p.T_kf_cur, p) for p in (best, lg) if p is not None]
         chosen = next(((T, p) for T, p in candidates if p.quality >= self.cfg.odometry.min_quality
                        and not self._jumped(T)), None)
         if chosen is None:
@@ -625,9 +625,8 @@ class StereoOdometry:
     def _lightglue_pnp(self, kf: _Keyframe, features: Features) -> Optional[PriorPose]:
         """LightGlue of ``features`` against the keyframe's keypoints with depth (only those can pose the frame,
         and fewer keypoints make LightGlue cheaper), PnP on the matches."""
-        matches = self._timed("lightglue", self.matcher.match, kf.features, features)
-        return self._timed("pnp", solve_pnp, kf.points[matches.index0], features.keypoints[matches.index1],
-                           self.intrinsics, self.cfg.prior_pose)
+        return self._timed("lightglue", relative_pose, self.matcher, kf.features, kf.points, features,
+                           self.intrinsics, self.cfg.prior_pose).prior
 
     def _new_keyframe(self, frame: StereoFrame, gray: np.ndarray, T_world_cam: np.ndarray, features: Features,
                       depth: np.ndarray) -> _Keyframe:

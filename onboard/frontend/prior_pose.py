@@ -94,12 +94,24 @@ def register_depth(depth_kf: np.ndarray, depth_cur: np.ndarray, intr: PinholeInt
     return PriorPose(np.array(res.T_target_source), "gicp", int(res.num_inliers), float(quality) if res.converged else 0.0)
 
 
+def better_prior(pnp: Optional[PriorPose], gicp: Optional[PriorPose],
+                 cfg: PriorPoseConfig = PriorPoseConfig()) -> Optional[PriorPose]:
+    """The one decision between a PnP pose and a GICP pose of the same frame (the odometry's and
+    :func:`estimate_prior_pose`'s): PnP with at least ``cfg.min_inliers`` inliers stands; otherwise the one of higher
+    quality, a GICP that did not converge (quality 0) never; None when neither exists."""
+    if pnp is not None and pnp.inliers >= cfg.min_inliers:
+        return pnp
+    usable = [p for p in (pnp, gicp if gicp is not None and gicp.quality > 0 else None) if p is not None]
+    return max(usable, key=lambda p: p.quality) if usable else None
+
+
 def estimate_prior_pose(points_kf: np.ndarray, uv_cur: np.ndarray, intr: PinholeIntrinsics,
                         depth_kf: np.ndarray, depth_cur: np.ndarray, cfg: PriorPoseConfig = PriorPoseConfig(),
                         T_kf_cur_guess: np.ndarray = np.eye(4)) -> Optional[PriorPose]:
-    """PnP first; GICP (started from the PnP pose if any, else the guess) when inliers are few."""
+    """PnP first; GICP (started from the PnP pose if any, else the guess) when inliers are few, kept only when
+    :func:`better_prior` says it beats the weak PnP."""
     pnp = solve_pnp(points_kf, uv_cur, intr, cfg)
     if pnp is not None and pnp.inliers >= cfg.min_inliers:
         return pnp
     gicp = register_depth(depth_kf, depth_cur, intr, pnp.T_kf_cur if pnp is not None else T_kf_cur_guess, cfg)
-    return gicp if gicp is not None else pnp
+    return better_prior(pnp, gicp, cfg)
