@@ -265,8 +265,52 @@ class StoreConfig(_Section):
 
 
 class LoopConfig(_Section):
-    min_inliers: int = Field(default=100, gt=0)
-    top_k: int = Field(default=5, gt=0)
+    """Offboard loop closure (``lsg offboard run``): place recognition on the keyframe databases, verification by
+    LightGlue + PnP, registration of the query keyframe into the candidate's submap by render + warp loss."""
+
+    codebook_size: int = Field(default=32, ge=2, description="VLAD clusters of ALIKED descriptors (fitted on the "
+                               "flight's own keyframes)")
+    codebook_samples: int = Field(default=50000, ge=100, description="descriptors sampled to fit the codebook")
+    top_k: int = Field(default=5, gt=0, description="candidates per keyframe from place recognition")
+    exclude_recent_s: float = Field(default=30.0, ge=0, description="candidates must be this much older than the "
+                                    "query (and in another submap)")
+    min_inliers: int = Field(default=100, gt=0, description="PnP + RANSAC inliers that accept a loop")
+    max_drift_fraction: float = Field(default=0.1, gt=0, description="a loop's correction of the odometry larger than "
+                                      "this share of the path flown between its keyframes (plus max_drift_floor_m) is "
+                                      "rejected as implausible")
+    max_drift_floor_m: float = Field(default=2.0, ge=0)
+    refine: bool = Field(default=True, description="refine the PnP prior by registering the query keyframe into the "
+                         "candidate's submap (render + warp loss)")
+    refine_iterations: int = Field(default=100, gt=0, description="Adam steps of the registration at most")
+    refine_patience: int = Field(default=30, ge=1, description="its early stop: steps without a 0.1 % lower loss (the "
+                                 "warp term's floor makes the loss fall slowly near the PnP prior)")
+    render_scale: float = Field(default=0.5, gt=0, le=1, description="render scale of the registration")
+    warp_points: Literal["stereo", "rendered"] = Field(default="stereo", description="the registration's warp "
+                                                       "term lifts the match's keypoints with its stereo depth, or "
+                                                       "with the submap's rendered depth (as onboard tracking)")
+    sigma_translation_m: float = Field(default=0.05, gt=0, description="loop edge sigma at min_inliers inliers and "
+                                       "1 px residual (scales with both)")
+    sigma_rotation_deg: float = Field(default=0.1, gt=0)
+
+
+class PoseGraphConfig(_Section):
+    """The offboard pose graph (GTSAM): keyframe poses, odometry edges, loop edges under a robust kernel."""
+
+    odometry_sigma_translation: float = Field(default=0.02, gt=0, description="odometry edge translation sigma per "
+                                              "meter moved, at quality 1 (divided by the quality)")
+    odometry_sigma_rotation_deg: float = Field(default=0.05, gt=0, description="rotation sigma per meter moved")
+    odometry_sigma_floor_m: float = Field(default=0.01, gt=0, description="translation sigma of a short edge")
+    odometry_sigma_floor_deg: float = Field(default=0.1, gt=0, description="rotation sigma of a short edge")
+    broken_edge_sigma_m: float = Field(default=10.0, gt=0, description="an edge across a restarted pose chain "
+                                       "(quality 0): barely constrains")
+    broken_edge_sigma_deg: float = Field(default=30.0, gt=0)
+    robust_kernel: Literal["cauchy", "huber", "gnc", "none"] = Field(default="cauchy", description="the loop edges' "
+                                                                      "robust cost (see offboard/pose_graph/graph.py)")
+    kernel_width: float = Field(default=3.0, gt=0, description="cauchy / huber: the final width, in sigmas of the "
+                                "loop's residual")
+    gnc_inlier_probability: float = Field(default=0.99, gt=0, lt=1, description="gnc: a loop whose residual lies "
+                                          "beyond this chi-square quantile is an outlier")
+    max_iterations: int = Field(default=100, gt=0, description="Levenberg-Marquardt iterations")
 
 
 class ZenohConfig(_Section):
@@ -422,6 +466,7 @@ class Config(_Section):
     submap: SubmapConfig = SubmapConfig()
     store: StoreConfig = StoreConfig()
     loop: LoopConfig = LoopConfig()
+    pose_graph: PoseGraphConfig = PoseGraphConfig()
     zenoh: ZenohConfig = ZenohConfig()
     mavlink: MavlinkConfig = MavlinkConfig()
     runtime: RuntimeConfig = RuntimeConfig()
@@ -513,6 +558,13 @@ def parse_override(text: str) -> dict[str, Any]:
     return tree
 
 
+def with_overrides(data: dict[str, Any], overrides: list[str] | tuple[str, ...]) -> dict[str, Any]:
+    """A config tree with ``key.sub=value`` overrides merged in (the input is not changed)."""
+    for o in overrides:
+        data = _merge(data, parse_override(o))
+    return data
+
+
 def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> Config:
     """Validate a nested dict into a :class:`Config`; errors name the key and ``source``."""
     try:
@@ -529,9 +581,7 @@ def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> Config:
 def load_config(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> Config:
     """Load, merge (``extends``, then overrides) and validate a YAML config file."""
     path = Path(path)
-    data = _load_tree(path)
-    for o in overrides:
-        data = _merge(data, parse_override(o))
+    data = with_overrides(_load_tree(path), overrides)
     if "source" in data:
         raise ConfigError(f"{path}: source: unknown key")
     return config_from_dict(data, str(path.resolve()))

@@ -58,3 +58,12 @@ def indoor_log(tmp_path_factory, indoor_cfg):
     path = tmp_path_factory.mktemp("sim") / "indoor.mcap"
     record_simulation(indoor_cfg, path)
     return path
+
+
+@pytest.fixture(scope="session")
+def loop_flight(tmp_path_factory):
+    """The small simulated flight folder with a revisit (tests/loop_flight.py): (folder, {'ground_truth', 'cfg'})."""
+    from .loop_flight import build_loop_flight
+
+    folder = tmp_path_factory.mktemp("loop_flight") / "flight"
+    return folder, build_loop_flight(folder)

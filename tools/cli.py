@@ -220,6 +220,29 @@ def _cmd_offboard_check(a) -> int:
     return 0
 
 
+def _cmd_offboard_run(a) -> int:
+    """Loop closure, pose graph and Gaussian adjustment of a flight folder; outputs into --out."""
+    from offboard.loop_evaluation import evaluate_loops, ground_truth_in_estimate_frame
+    from offboard.outputs import write_outputs
+    from offboard.run import close_loops
+    from onboard.io.trajectory_files import load_trajectory
+
+    t0 = time.perf_counter()
+    result = close_loops(a.flight_dir, a.overrides, progress=lambda m: print(f"offboard: {m}", flush=True))
+    evaluation = gt_xyz = None
+    if a.ground_truth:  # evaluation only, after every stage has run
+        gt = load_trajectory(a.ground_truth)
+        evaluation, gt_xyz = evaluate_loops(result, gt), ground_truth_in_estimate_frame(result, gt)
+    summary = write_outputs(result, a.out, evaluation, gt_xyz)
+    print(f"offboard: {summary['loops_accepted']} loops, {summary['keyframes']} keyframes optimised in "
+          f"{time.perf_counter() - t0:.0f} s -> {a.out} (report.md, trajectory.tum, submaps/)")
+    if evaluation is not None:
+        g = summary["ground_truth"]
+        print(f"offboard: against the ground truth: ATE {g['ate_before_m']:.3f} m -> {g['ate_after_m']:.3f} m, "
+              f"{g['false_loops']} false loops, {g['revisits_with_loop']}/{g['revisits']} revisits with a loop")
+    return 0
+
+
 def _cmd_autopilot_check(a) -> int:
     """Wait for the autopilot, send it poses for a few seconds, report whether its EKF fuses them."""
     from onboard.config import load_config
@@ -326,7 +349,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("overrides", nargs="*", metavar="key.sub=value")
     b.set_defaults(func=_cmd_onboard)
 
-    g = sub.add_parser("offboard", help="ground station: receive and check flight folders")
+    g = sub.add_parser("offboard", help="ground station: receive, check and optimise flight folders")
     gsub = g.add_subparsers(dest="offboard_command", required=True)
     gr = gsub.add_parser("receive", help="fetch the drone's closed submaps over Zenoh into a flight folder "
                                          "(resumes where it stopped)")
@@ -345,6 +368,14 @@ def build_parser() -> argparse.ArgumentParser:
     gc = gsub.add_parser("check", help="validate a flight folder (every checksum, count and shape) and list it")
     gc.add_argument("flight_dir")
     gc.set_defaults(func=_cmd_offboard_check)
+    gx = gsub.add_parser("run", help="loop closure (place recognition, verification, registration), GTSAM pose graph "
+                                     "and Gaussian adjustment of a flight folder")
+    gx.add_argument("flight_dir")
+    gx.add_argument("--out", required=True, help="output folder (trajectory, corrected submaps, loops.csv, report)")
+    gx.add_argument("--ground-truth", help="a trajectory (TUM, KITTI, EuRoC or an .mcap log) to evaluate against, "
+                                           "after every stage has run")
+    gx.add_argument("overrides", nargs="*", metavar="key.sub=value", help="on the flight's own config")
+    gx.set_defaults(func=_cmd_offboard_run)
 
     ap = sub.add_parser("autopilot", help="the link to the autopilot")
     apsub = ap.add_subparsers(dest="autopilot_command", required=True)

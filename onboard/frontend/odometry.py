@@ -625,8 +625,9 @@ class StereoOdometry:
     def _lightglue_pnp(self, kf: _Keyframe, features: Features) -> Optional[PriorPose]:
         """LightGlue of ``features`` against the keyframe's keypoints with depth (only those can pose the frame,
         and fewer keypoints make LightGlue cheaper), PnP on the matches."""
-        return self._timed("lightglue", relative_pose, self.matcher, kf.features, kf.points, features,
-                           self.intrinsics, self.cfg.prior_pose).prior
+        # the keyframe's first len(features) points are its keypoints' (corners the tracker added follow them)
+        return self._timed("lightglue", relative_pose, self.matcher, kf.features, kf.points[:len(kf.features)],
+                           features, self.intrinsics, self.cfg.prior_pose).prior
 
     def _new_keyframe(self, frame: StereoFrame, gray: np.ndarray, T_world_cam: np.ndarray, features: Features,
                       depth: np.ndarray) -> _Keyframe:

@@ -31,12 +31,12 @@ from ..config import Config
 from ..frontend.features import Features, LightGlueMatcher
 from ..frontend.keyframe_record import KeyframeRecord
 from ..geometry.camera import PinholeIntrinsics
-from ..geometry.se3 import inverse, transform_points
+from ..geometry.se3 import inverse
 from ..mapping.mapper import GaussianMapper, MappingStep
 from ..mapping.view import MappingView
 from ..submap.format import Submap, encode_image
 from ..submap.keyframes import KeyframeDatabase, KeyframeEntry
-from ..tracking.gs_tracker import TrackingResult, WarpTerms, track
+from ..tracking.gs_tracker import TrackingResult, WarpTerms, track, warp_terms
 
 log = logging.getLogger(__name__)
 
@@ -248,20 +248,7 @@ class GaussianSlam:
             return None
         with torch.no_grad():
             out = self.mapper.render(prev.view)
-        scale = view.camera.width / self.intrinsics.width
-        uv_prev = (prev.record_features.keypoints[m.index0] + 0.5) * scale - 0.5
-        u = np.clip(np.rint(uv_prev[:, 0]).astype(int), 0, view.camera.width - 1)
-        v = np.clip(np.rint(uv_prev[:, 1]).astype(int), 0, view.camera.height - 1)
-        sil = out.silhouette.numpy()[v, u]
-        depth = out.depth.numpy()[v, u] / np.maximum(sil, 1e-6)
-        keep = (sil > self.cfg.tracking.silhouette_threshold) & (depth > 0) & \
-            (depth < self.cfg.tracking.max_keypoint_depth_m)
-        if not keep.any():
-            return None
-        p_cam = view.camera.unproject(uv_prev[keep].astype(np.float64), depth[keep])
-        points = transform_points(prev.T_world_cam, p_cam)
-        uv_cur = (record.features.keypoints[m.index1[keep]] + 0.5) * scale - 0.5
-        dtype = self.mapper.gaussians.means.dtype
-        return WarpTerms(torch.as_tensor(points, dtype=dtype), torch.as_tensor(uv_cur, dtype=dtype),
-                         torch.as_tensor(prev.record_features.descriptors[m.index0[keep]], dtype=dtype),
-                         record.features.descriptor_map, scale)
+        f = prev.record_features
+        return warp_terms(out, prev.T_world_cam, f.keypoints[m.index0], f.descriptors[m.index0],
+                          record.features.keypoints[m.index1], record.features.descriptor_map, view.camera,
+                          view.camera.width / self.intrinsics.width, self.cfg.tracking, self.mapper.gaussians.means.dtype)

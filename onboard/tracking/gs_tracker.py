@@ -28,12 +28,13 @@ import torch
 
 from ..config import TrackingConfig
 from ..frontend.features import DescriptorMap
-from ..geometry.se3 import rotation_angle_deg
+from ..geometry.camera import PinholeIntrinsics
+from ..geometry.se3 import rotation_angle_deg, transform_points
 from ..mapping.losses import masked_l1
 from ..mapping.view import MappingView
 from ..splat.gaussians import GaussianMap
 from ..splat.projection import se3_exp
-from ..splat.render import render
+from ..splat.render import RenderOutput, render
 
 IMPROVEMENT = 1e-3  # a step counts as progress when it lowers the best loss by this fraction
 
@@ -69,6 +70,29 @@ class TrackingResult:
     iterations: int
     coverage: float
     seconds: float
+
+
+def warp_terms(rendered_prev: RenderOutput, T_world_prev: np.ndarray, keypoints_prev: np.ndarray,
+               desc_prev: np.ndarray, keypoints_cur: np.ndarray, descriptor_map: Optional[DescriptorMap],
+               camera: PinholeIntrinsics, pixel_scale: float, cfg: TrackingConfig,
+               dtype: torch.dtype = torch.float32) -> Optional[WarpTerms]:
+    """The warp terms of M matched keypoints: keypoints_prev (M, 2) full-resolution pixels of the previous view, lifted
+    with its rendered depth (``rendered_prev``, at ``camera`` = render scale, from ``T_world_prev``), desc_prev (M, D)
+    their descriptors, keypoints_cur (M, 2) their matches in the current view (full resolution); matches under the
+    silhouette threshold, without rendered depth or farther than ``max_keypoint_depth_m`` are dropped (None: none
+    left)."""
+    uv_prev = (np.asarray(keypoints_prev, np.float64) + 0.5) * pixel_scale - 0.5
+    u = np.clip(np.rint(uv_prev[:, 0]).astype(int), 0, camera.width - 1)
+    v = np.clip(np.rint(uv_prev[:, 1]).astype(int), 0, camera.height - 1)
+    sil = rendered_prev.silhouette.detach().numpy()[v, u]
+    depth = rendered_prev.depth.detach().numpy()[v, u] / np.maximum(sil, 1e-6)
+    keep = (sil > cfg.silhouette_threshold) & (depth > 0) & (depth < cfg.max_keypoint_depth_m)
+    if not keep.any():
+        return None
+    points = transform_points(T_world_prev, camera.unproject(uv_prev[keep], depth[keep]))
+    uv_cur = (np.asarray(keypoints_cur, np.float64)[keep] + 0.5) * pixel_scale - 0.5
+    return WarpTerms(torch.as_tensor(points, dtype=dtype), torch.as_tensor(uv_cur, dtype=dtype),
+                     torch.as_tensor(np.asarray(desc_prev)[keep], dtype=dtype), descriptor_map, pixel_scale)
 
 
 def _pose(T_start: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
