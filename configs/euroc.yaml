@@ -28,3 +28,6 @@ tracking:
 # 0.3 m, so 30 m holds ~100 of them; the paper found no effect of the length on accuracy.
 submap:
   length_m: 30.0
+# Offboard loop closure: a drone indoors comes back to a place within seconds, not minutes as a car does.
+loop:
+  exclude_recent_s: 10.0

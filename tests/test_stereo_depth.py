@@ -125,3 +125,13 @@ def test_onnx_backend_rejects_bad_models(tmp_path, sim_frame):
 def test_config_requires_a_model_for_onnx():
     with pytest.raises(ValueError, match="needs 'onnx_model'"):
         StereoConfig(backend="onnx")
+
+
+def test_the_interface_imports_no_backend():
+    """The backends depend on the stereo-depth interface, never the reverse (no import cycle)."""
+    import ast
+    import onboard.depth.stereo as interface
+
+    tree = ast.parse(open(interface.__file__).read())
+    imported = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
+    assert not imported & {"sgbm", "onnx_stereo", "factory"}

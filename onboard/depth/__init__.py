@@ -2,6 +2,8 @@
 
     depth = make_stereo_depth(cfg.stereo, calibration).compute(left, right)
 """
-from .stereo import DepthResult, SgbmStereo, StereoDepth, make_stereo_depth
+from .factory import make_stereo_depth
+from .sgbm import SgbmStereo
+from .stereo import DepthResult, StereoDepth
 
 __all__ = ["DepthResult", "SgbmStereo", "StereoDepth", "make_stereo_depth"]

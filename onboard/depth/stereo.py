@@ -1,4 +1,4 @@
-"""The stereo-depth interface, its result, the SGBM backend and the backend factory."""
+"""The stereo-depth interface and its result (the backends depend on it: `sgbm.py`, `onnx_stereo.py`)."""
 from __future__ import annotations
 
 import abc
@@ -51,38 +51,3 @@ class StereoDepth(abc.ABC):
 
 def to_gray(img: np.ndarray) -> np.ndarray:
     return img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
-
-
-class SgbmStereo(StereoDepth):
-    """OpenCV semi-global matching, 3-way mode, on gray images.
-
-    Left-right consistency is SGBM's own check (``disp12MaxDiff``), speckles are removed by its
-    connected-component filter, disparities are sub-pixel (1/16 px).
-    """
-
-    def __init__(self, cfg: StereoConfig, calibration: StereoCalibration):
-        super().__init__(cfg, calibration)
-        bs = cfg.block_size
-        self.matcher = cv2.StereoSGBM_create(
-            minDisparity=0, numDisparities=cfg.num_disparities, blockSize=bs,
-            P1=8 * bs * bs, P2=32 * bs * bs, disp12MaxDiff=cfg.lr_max_diff, preFilterCap=63,
-            uniquenessRatio=cfg.uniqueness_ratio, speckleWindowSize=cfg.speckle_window,
-            speckleRange=cfg.speckle_range, mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
-
-    def disparity(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
-        raw = self.matcher.compute(to_gray(left), to_gray(right))
-        return raw.astype(np.float32) / 16.0
-
-
-def make_stereo_depth(cfg: StereoConfig, calibration: StereoCalibration, config_dir=None) -> StereoDepth:
-    """The configured backend. ``config_dir`` resolves a relative ``onnx_model`` path."""
-    if cfg.backend == "sgbm":
-        return SgbmStereo(cfg, calibration)
-    from pathlib import Path
-
-    from .onnx_stereo import OnnxStereo
-
-    model = Path(cfg.onnx_model)
-    if config_dir is not None and not model.is_absolute():
-        model = Path(config_dir) / model
-    return OnnxStereo(cfg, calibration, model)

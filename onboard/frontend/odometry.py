@@ -60,7 +60,8 @@ import cv2
 import numpy as np
 
 from ..config import Config
-from ..depth.stereo import StereoDepth, make_stereo_depth, to_gray
+from ..depth.factory import make_stereo_depth
+from ..depth.stereo import StereoDepth, to_gray
 from ..geometry.camera import StereoCalibration
 from ..geometry.se3 import inverse, rotation_angle_deg, se3_exp, se3_log, transform_points
 from ..io.errors import log
