@@ -27,6 +27,7 @@ import argparse
 import hashlib
 import importlib.util
 import json
+import logging
 import sys
 import time
 from pathlib import Path
@@ -412,4 +413,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    # the exporter logs one warning per torchvision operator it cannot register (torchvision is not installed
+    # beside the CPU torch, and these models use none): a set-up shows its own progress lines instead
+    logging.getLogger("torch.onnx").setLevel(logging.ERROR)
     sys.exit(main())
