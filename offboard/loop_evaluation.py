@@ -16,6 +16,7 @@ from onboard.geometry.se3 import interpolate_poses, inverse, rotation_angle_deg
 
 from .evaluation.trajectory_metrics import associate_and_align, ate
 from .run import OffboardResult
+from onboard.errors import InputError
 
 FALSE_LOOP_M = 1.0
 FALSE_LOOP_DEG = 5.0
@@ -34,7 +35,7 @@ def evaluate_loops(result: OffboardResult, ground_truth: tuple[np.ndarray, np.nd
     gt_stamps, gt_poses = ground_truth
     inside = (stamps >= gt_stamps[0]) & (stamps <= gt_stamps[-1])
     if inside.sum() < 3:
-        raise ValueError(f"only {int(inside.sum())} keyframes lie inside the ground truth's time span")
+        raise InputError(f"only {int(inside.sum())} keyframes lie inside the ground truth's time span")
     gt = interpolate_poses(gt_stamps, gt_poses, stamps[inside])
     gt_all = np.full((len(kf), 4, 4), np.nan)
     gt_all[inside] = gt

@@ -18,7 +18,7 @@ import numpy as np
 
 from onboard.config import Config, RigConfig, config_from_dict, with_overrides
 from onboard.frontend.features import AlikedExtractor, LightGlueMatcher
-from onboard.submap.format import Submap, read_flight, validate_flight
+from onboard.submap.format import FlightFormatError, Submap, read_flight, validate_flight
 
 from .adjustment import adjust_submap
 from .flight_keyframes import FlightKeyframes
@@ -86,7 +86,7 @@ def close_loops(flight_dir: str | Path, overrides: list[str] | tuple[str, ...] =
     cfg = flight_config(flight, overrides)
     submaps = validate_flight(flight_dir, with_images=True)
     if not submaps:
-        raise ValueError(f"{flight_dir}: the flight holds no submap on disk")
+        raise FlightFormatError(flight_dir, "the flight holds no submap on disk")
     intrinsics = RigConfig(**flight["rig"]).calibration.intrinsics
     keyframes = FlightKeyframes(submaps, intrinsics, _segment_starts(flight))
     progress(f"flight {flight['flight_id']}: {len(submaps)} submaps, {len(keyframes)} keyframes, "

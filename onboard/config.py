@@ -18,10 +18,11 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from .geometry.camera import PinholeIntrinsics, StereoCalibration
+from .errors import InputError
 from .geometry.se3 import is_rigid
 
 
-class ConfigError(ValueError):
+class ConfigError(InputError):
     """A configuration file or override is malformed; the message names the key and the file."""
 
 

@@ -51,3 +51,26 @@ def test_an_override_a_command_cannot_honour_is_an_error_naming_the_key(tmp_path
     assert "mavlink.connection is given by --mavlink too" in capsys.readouterr().err
     assert main(["main", "--out", str(tmp_path), "zenoh={listen: ['tcp/0.0.0.0:7447']}"]) == 2
     assert "zenoh.listen cannot be overridden" in capsys.readouterr().err
+
+
+def test_only_input_errors_are_reported_as_the_users(monkeypatch, capsys):
+    """An InputError (any area) is one line and exit 2; any other exception is a bug and keeps its traceback."""
+    import pytest
+
+    import tools.cli as cli
+    from onboard.errors import InputError
+    from onboard.splat.ply import PlyError
+
+    assert issubclass(PlyError, InputError)
+
+    def raises(exc):
+        def command(_):
+            raise exc
+        return command
+
+    monkeypatch.setattr(cli, "_cmd_offboard_check", raises(PlyError("map.ply", "vertex count -1")))
+    assert main(["offboard", "check", "x"]) == 2
+    assert "map.ply: vertex count -1" in capsys.readouterr().err
+    monkeypatch.setattr(cli, "_cmd_offboard_check", raises(ValueError("a bug")))
+    with pytest.raises(ValueError, match="a bug"):
+        main(["offboard", "check", "x"])

@@ -90,14 +90,14 @@ def _cmd_evaluate(a) -> int:
 
 
 def _cmd_odometry(a) -> int:
-    from onboard.config import load_config
+    from onboard.config import ConfigError, load_config
     from onboard.io.sequences import open_sequence
     from tools.run_odometry import format_summary, run_odometry
 
     cfg = load_config(a.config, a.overrides)
     if a.sequence == "sim":
         if cfg.sim is None:
-            raise ValueError(f"{a.config} has no sim: section; give a sequence path or a simulator config")
+            raise ConfigError(f"{a.config} has no sim: section; give a sequence path or a simulator config")
         from tools.sim.simulator import StereoSimulator
 
         sequence = StereoSimulator(cfg)
@@ -123,12 +123,14 @@ def _cmd_odometry(a) -> int:
 
 
 def refuse_overridden(overrides: list[str], keys: dict[str, str]) -> None:
-    """ValueError naming the key when an override sets one of ``keys`` (key -> why the command cannot honour it)."""
+    """ConfigError naming the key when an override sets one of ``keys`` (key -> why the command cannot honour it)."""
+    from onboard.config import ConfigError
+
     for o in overrides:
         key = o.partition("=")[0].strip()
         for refused, why in keys.items():
             if key == refused or key.startswith(refused + ".") or refused.startswith(key + "."):
-                raise ValueError(f"override {o!r}: {refused} {why}")
+                raise ConfigError(f"override {o!r}: {refused} {why}")
 
 
 def _cmd_onboard(a) -> int:
@@ -258,7 +260,7 @@ def _cmd_autopilot_check(a) -> int:
 
 def _cmd_main(a) -> int:
     """The main job: simulated flight -> Zenoh -> onboard process -> MAVLink -> evaluation (tools/main_job.py)."""
-    from onboard.config import load_config
+    from onboard.config import ConfigError, load_config
     from tools.main_job import format_main_summary, run_main_job
 
     refuse_overridden(a.overrides, {
@@ -268,7 +270,7 @@ def _cmd_main(a) -> int:
         "zenoh.connect": "cannot be overridden in lsg main: it links its own processes on tcp/127.0.0.1:7447"})
     cfg = load_config(a.config, a.overrides)
     if cfg.sim is None:
-        raise ValueError(f"{a.config} has no sim: section; the main job needs a simulator config")
+        raise ConfigError(f"{a.config} has no sim: section; the main job needs a simulator config")
     summary = run_main_job(cfg, a.config, list(a.overrides), Path(a.out), _Progress)
     print(format_main_summary(summary))
     return 0
@@ -399,8 +401,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from onboard.config import ConfigError
-    from onboard.io.errors import DatasetError
+    from onboard.errors import InputError
 
     parser = build_parser()
     # key.sub=value overrides may follow the options even after a positional (argparse leaves them over then)
@@ -411,7 +412,7 @@ def main(argv: list[str] | None = None) -> int:
         args.overrides = [*args.overrides, *extra]
     try:
         return args.func(args)
-    except (ConfigError, DatasetError, ValueError) as e:
+    except InputError as e:  # the user's input (anything else is a bug: its traceback is kept)
         print(f"lsg {args.command}: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

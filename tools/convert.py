@@ -10,6 +10,7 @@ from onboard.io.frames import StereoFrame, StereoSequence
 from onboard.io.kitti import write_kitti
 from onboard.io.mcap_log import McapLogWriter
 from onboard.io.sequences import open_sequence
+from onboard.errors import InputError
 
 TARGETS = ("mcap", "kitti", "euroc")
 
@@ -29,7 +30,7 @@ def convert(src: str | Path, dst: str | Path, to: str, src_kind: str = "auto", s
     Returns {"frames": written, "skipped": count, "skip_reasons": [...]}.
     """
     if to not in TARGETS:
-        raise ValueError(f"unknown target {to!r}; expected one of {TARGETS}")
+        raise InputError(f"unknown target {to!r}; expected one of {TARGETS}")
     seq = open_sequence(src, src_kind, sequence=sequence, color=color)
     frames = _counted(seq, progress)
     if to == "mcap":

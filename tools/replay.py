@@ -21,6 +21,7 @@ from onboard.io.sequences import open_sequence
 from onboard.runtime.messages import FrameMessage, encode_frame
 from onboard.runtime.realtime import RealtimeSection
 from onboard.runtime.transport import keys, open_session
+from onboard.errors import InputError
 
 
 READ_MARGIN_S = 0.003  # in real time the next frame is read twice its usual read time plus this before it can be due
@@ -43,7 +44,7 @@ def replay(src: str | Path, zcfg: ZenohConfig, rate: float = 1.0, encoding: str 
     (a frame published before the route is up is lost); ValueError if none appears.
     """
     if rate < 0:
-        raise ValueError(f"rate must be >= 0, got {rate}")
+        raise InputError(f"rate must be >= 0, got {rate}")
     seq = open_sequence(src)
     own = session is None
     session = session or open_session(zcfg)
@@ -52,7 +53,7 @@ def replay(src: str | Path, zcfg: ZenohConfig, rate: float = 1.0, encoding: str 
         deadline = time.monotonic() + wait_for_subscriber_s
         while wait_for_subscriber_s > 0 and not pub.matching_status.matching:
             if time.monotonic() > deadline:
-                raise ValueError(f"no subscriber on {keys(zcfg.prefix)['stereo']} after {wait_for_subscriber_s} s "
+                raise InputError(f"no subscriber on {keys(zcfg.prefix)['stereo']} after {wait_for_subscriber_s} s "
                                  f"(connect {zcfg.connect}, listen {zcfg.listen})")
             time.sleep(0.01)
         sent, published, seconds = _publish(seq, pub, rate, encoding, progress,

@@ -16,6 +16,7 @@ from onboard.frontend.odometry import OdometryResult
 from onboard.io.frames import StereoFrame
 from onboard.io.trajectory_files import write_kitti_poses, write_kitti_times, write_tum
 from onboard.pipeline import SlamEstimator
+from onboard.errors import InputError
 
 
 def latency_summary(results: list[OdometryResult]) -> dict:
@@ -65,7 +66,7 @@ def run_odometry(frames: Iterable[StereoFrame], cfg: Config, out_dir: str | Path
                 progress(len(results), total or len(results))
     store = odometry.close() if odometry is not None else {}
     if not results:
-        raise ValueError("the sequence yielded no frame")
+        raise InputError("the sequence yielded no frame")
     posed = [r for r in results if r.posed]  # frames the odometry could not pose have no pose in the trajectory
     stamps = np.array([r.stamp_ns for r in posed], dtype=np.int64)
     poses = np.stack([r.T_world_cam for r in posed])

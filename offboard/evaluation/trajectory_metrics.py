@@ -13,6 +13,7 @@ from evo.core import metrics, sync
 from evo.core.trajectory import PoseTrajectory3D
 
 from onboard.geometry.se3 import inverse, rotation_angle_deg
+from onboard.errors import InputError
 
 KITTI_LENGTHS_M = (100, 200, 300, 400, 500, 600, 700, 800)
 ALIGNMENTS = ("se3", "sim3", "none")
@@ -40,14 +41,14 @@ def associate_and_align(est: tuple[np.ndarray, np.ndarray], gt: tuple[np.ndarray
                         align: str = "se3", max_diff_s: float = 0.01) -> Associated:
     """Match stamps (within ``max_diff_s``) and align the estimate: SE(3), Sim(3) (Umeyama) or none."""
     if align not in ALIGNMENTS:
-        raise ValueError(f"align must be one of {ALIGNMENTS}, got {align!r}")
+        raise InputError(f"align must be one of {ALIGNMENTS}, got {align!r}")
     try:
         traj_gt, traj_est = sync.associate_trajectories(to_evo(*gt), to_evo(*est), max_diff=max_diff_s)
         matched = traj_est.num_poses
     except sync.SyncException:
         matched = 0
     if matched < 3:
-        raise ValueError(f"only {matched} estimated poses match ground-truth stamps "
+        raise InputError(f"only {matched} estimated poses match ground-truth stamps "
                          f"(within {max_diff_s} s): check that both files use the same clock")
     aligned = copy.deepcopy(traj_est)
     scale, T = 1.0, np.eye(4)

@@ -20,6 +20,7 @@ import onnxruntime as ort
 from ..config import StereoConfig
 from ..geometry.camera import StereoCalibration
 from .stereo import StereoDepth, to_gray
+from ..errors import InputError
 
 
 class OnnxStereo(StereoDepth):
@@ -33,14 +34,14 @@ class OnnxStereo(StereoDepth):
         try:
             self.session = ort.InferenceSession(str(model_path), providers=providers)
         except Exception as e:  # onnxruntime raises its own exception types for bad files
-            raise ValueError(f"{model_path}: not a loadable ONNX model: {e}") from None
+            raise InputError(f"{model_path}: not a loadable ONNX model: {e}") from None
         inputs = {i.name: i for i in self.session.get_inputs()}
         if set(inputs) != {"left", "right"} or len(self.session.get_outputs()) != 1:
-            raise ValueError(f"{model_path}: expected inputs 'left', 'right' and one disparity output, got "
+            raise InputError(f"{model_path}: expected inputs 'left', 'right' and one disparity output, got "
                              f"inputs {sorted(inputs)} and {len(self.session.get_outputs())} outputs")
         shape = inputs["left"].shape
         if len(shape) != 4 or shape[1] not in (1, 3):
-            raise ValueError(f"{model_path}: input 'left' must be (1, C, H, W) with C 1 or 3, got {shape}")
+            raise InputError(f"{model_path}: input 'left' must be (1, C, H, W) with C 1 or 3, got {shape}")
         self.channels = int(shape[1])
         self.model_hw = (shape[2], shape[3]) if all(isinstance(s, int) for s in shape[2:]) else None
         self.provider = self.session.get_providers()[0]

@@ -15,12 +15,13 @@ import cv2
 import numpy as np
 
 from onboard.config import FeatureConfig
+from ..errors import InputError
 
 REPO_MODELS = Path(__file__).resolve().parents[2] / "models"
 COMPONENTS = ["map_c1", "map_c2", "map_c3", "map_c4"]
 
 
-class ModelMissingError(RuntimeError):
+class ModelMissingError(InputError):
     """An ONNX model the front end needs is not on disk (set-up exports it)."""
 
 

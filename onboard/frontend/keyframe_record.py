@@ -12,11 +12,12 @@ from typing import Optional
 
 import numpy as np
 
+from ..errors import InputError
 from ..io.npz import npz_bytes, read_npz
 from .features import DescriptorMap, Features
 
 
-class KeyframeRecordError(ValueError):
+class KeyframeRecordError(InputError):
     """Bytes that are not a readable keyframe record (the message says what is wrong)."""
 
 

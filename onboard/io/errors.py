@@ -4,10 +4,12 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
+from ..errors import InputError
+
 log = logging.getLogger("lsg.io")
 
 
-class DatasetError(ValueError):
+class DatasetError(InputError):
     """Input that cannot be read; the message names the file (and line, where there is one)."""
 
     def __init__(self, path: str | Path, message: str, line: int | None = None):

@@ -17,6 +17,7 @@ from .errors import DatasetError, read_text_file
 from .frames import StereoFrame, StereoSequence
 from .images import read_image, write_image
 from .trajectory_files import read_euroc_groundtruth, write_euroc_groundtruth
+from ..errors import InputError
 
 
 def read_euroc_sensor(path: Path) -> tuple[RawCamera, np.ndarray]:
@@ -141,7 +142,7 @@ def write_euroc(frames: Sequence[StereoFrame] | Iterator[StereoFrame], out_root:
         stamps.append(f.stamp_ns)
         poses.append(f.T_world_cam)
     if calib is None:
-        raise ValueError("no frames to write")
+        raise InputError("no frames to write")
     rate = 1e9 / np.median(np.diff(stamps)) if len(stamps) > 1 else 10.0
     for cam, T_BS in (("cam0", np.eye(4)), ("cam1", calib.T_left_right)):
         (mav0 / cam / "data.csv").write_text("#timestamp [ns],filename\n" + "\n".join(rows[cam]) + "\n")

@@ -13,6 +13,7 @@ from .errors import DatasetError, read_text_file
 from .frames import StereoFrame, StereoSequence
 from .images import read_image, write_image
 from .trajectory_files import read_kitti_poses, read_kitti_times, write_kitti_poses, write_kitti_times
+from ..errors import InputError
 
 
 def read_kitti_calib(path: Path) -> dict[str, np.ndarray]:
@@ -141,7 +142,7 @@ def write_kitti(frames: Sequence[StereoFrame] | Iterator[StereoFrame], out_root:
         poses.append(f.T_world_cam)
         n += 1
     if calib is None:
-        raise ValueError("no frames to write")
+        raise InputError("no frames to write")
     K = calib.intrinsics.K
     P_l = np.hstack([K, np.zeros((3, 1))])
     P_r = np.hstack([K, np.array([[-K[0, 0] * calib.baseline_m], [0.0], [0.0]])])

@@ -34,6 +34,7 @@ from ..geometry.se3 import make_pose, quat_to_rot, rot_to_quat
 from .errors import DatasetError, log
 from .frames import StereoFrame, StereoSequence
 from .images import decode_image, encode_png, image_channels
+from ..errors import InputError
 
 LEFT_IMAGE, RIGHT_IMAGE = "/camera/left/image", "/camera/right/image"
 LEFT_CALIB, RIGHT_CALIB = "/camera/left/calibration", "/camera/right/calibration"
@@ -82,7 +83,7 @@ class McapLogWriter:
 
     def __init__(self, path: str | Path, image_format: str = "png", metadata: Optional[dict[str, str]] = None):
         if image_format not in ("png", "raw"):
-            raise ValueError(f"image_format must be 'png' or 'raw', got {image_format!r}")
+            raise InputError(f"image_format must be 'png' or 'raw', got {image_format!r}")
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._partial = self.path.with_name(self.path.name + ".partial")

@@ -8,6 +8,7 @@ from .euroc import EurocReader
 from .frames import StereoSequence
 from .kitti import KittiReader
 from .mcap_log import McapLogReader
+from ..errors import InputError
 
 KINDS = ("auto", "mcap", "kitti", "euroc")
 
@@ -27,7 +28,7 @@ def detect_kind(path: str | Path) -> str:
 def open_sequence(path: str | Path, kind: str = "auto", sequence: str = "00", color: bool = False) -> StereoSequence:
     """A reader for ``path``; ``sequence`` and ``color`` apply to KITTI folders."""
     if kind not in KINDS:
-        raise ValueError(f"unknown sequence kind {kind!r}; expected one of {KINDS}")
+        raise InputError(f"unknown sequence kind {kind!r}; expected one of {KINDS}")
     kind = detect_kind(path) if kind == "auto" else kind
     if kind == "mcap":
         return McapLogReader(path)

@@ -9,6 +9,7 @@ import numpy as np
 
 from ..geometry.se3 import make_pose, orthonormalize, quat_to_rot, rot_to_quat
 from .errors import DatasetError, read_text_file
+from ..errors import InputError
 
 
 def _rows(path: Path, n_min: int, sep: str | None) -> list[tuple[int, list[float], list[str]]]:
@@ -149,7 +150,7 @@ def load_trajectory(path: str | Path, fmt: str = "auto", times_path: str | Path 
     i / rate_hz seconds. An .mcap log gives its ground-truth poses.
     """
     if fmt not in TRAJECTORY_FORMATS:
-        raise ValueError(f"unknown trajectory format {fmt!r}; expected one of {TRAJECTORY_FORMATS}")
+        raise InputError(f"unknown trajectory format {fmt!r}; expected one of {TRAJECTORY_FORMATS}")
     fmt = detect_format(path) if fmt == "auto" else fmt
     if fmt == "tum":
         return read_tum(path)

@@ -26,6 +26,7 @@ import numpy as np
 
 from ..config import ViewerConfig
 from ..geometry.se3 import rot_to_quat
+from ..config import ConfigError
 
 log = logging.getLogger(__name__)
 
@@ -43,7 +44,7 @@ class LiveView:
         try:
             self.server = foxglove.start_server(name="lsg onboard", host=cfg.host, port=cfg.port)
         except Exception as e:  # the port taken, a bad host
-            raise ValueError(f"cannot start the Foxglove server on {cfg.host}:{cfg.port}: {e}") from None
+            raise ConfigError(f"cannot start the Foxglove server on {cfg.host}:{cfg.port}: {e}") from None
         self.port = self.server.port
         self._image = CompressedImageChannel("/camera/left")
         self._pose = PoseInFrameChannel("/slam/pose")

@@ -40,6 +40,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # noqa: E402 (comm
 
 from ..config import MavlinkConfig  # noqa: E402
 from ..geometry.se3 import inverse, make_pose, rot_to_quat, so3_log  # noqa: E402
+from ..config import ConfigError
 
 log = logging.getLogger(__name__)
 ESTIMATOR_TYPE = mavlink2.MAV_ESTIMATOR_TYPE_VISION
@@ -255,7 +256,7 @@ class MavlinkSender:
             self.connection = mavutil.mavlink_connection(cfg.connection, source_system=cfg.system_id,
                                                          source_component=cfg.component_id, dialect="ardupilotmega")
         except Exception as e:  # pymavlink raises OSError, SerialException or ValueError by transport
-            raise ValueError(f"cannot open MAVLink connection {cfg.connection!r}: {e}") from None
+            raise ConfigError(f"cannot open MAVLink connection {cfg.connection!r}: {e}") from None
         self.frd = FrdConverter(T_body_cam, cfg.velocity_window_s, cfg.position_sigma_m, cfg.velocity_sigma_mps)
         self.sent = 0
         self.errors = 0

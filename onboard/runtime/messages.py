@@ -28,6 +28,7 @@ from typing import Optional
 
 import numpy as np
 
+from ..errors import InputError
 from ..io.errors import DatasetError
 from ..io.images import PNG_SIGNATURE, decode_image, encode_png
 
@@ -38,7 +39,7 @@ ENCODINGS = {"raw": 0, "png": 1}
 TRACKING_STATES = {0: "lost", 1: "ok", 2: "recovering"}
 
 
-class MessageError(ValueError):
+class MessageError(InputError):
     """A message that cannot be decoded (wrong magic, version, size or content)."""
 
 

@@ -7,6 +7,7 @@ import zenoh
 
 from ..config import ZenohConfig
 from .realtime import RealtimeSection, promote_zenoh_threads, warn_normal_priority
+from ..config import ConfigError
 
 
 def keys(prefix: str) -> dict[str, str]:
@@ -36,7 +37,7 @@ def open_session(cfg: ZenohConfig) -> zenoh.Session:
         try:
             session = zenoh.open(zenoh_config(cfg))
         except Exception as e:  # zenoh raises its own ZError for bad endpoints
-            raise ValueError(f"cannot open Zenoh session (mode {cfg.mode}, connect {cfg.connect}, "
+            raise ConfigError(f"cannot open Zenoh session (mode {cfg.mode}, connect {cfg.connect}, "
                              f"listen {cfg.listen}): {e}") from None
     if cfg.realtime_priority is not None and refused is None:
         refused = promote_zenoh_threads(cfg.realtime_priority)

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..errors import InputError
 from ..io.atomic import replace_file
 from .gaussians import GaussianMap
 
@@ -24,7 +25,7 @@ FLOAT_FIELDS = (["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2", 
 DTYPE = np.dtype([(name, "<f4") for name in FLOAT_FIELDS] + [("keyframe_id", "<i4")])
 
 
-class PlyError(ValueError):
+class PlyError(InputError):
     """A PLY file that is not a readable Gaussian map; the message names the file."""
 
     def __init__(self, path, message: str):

@@ -29,6 +29,7 @@ from typing import Any, Optional
 import cv2
 import numpy as np
 
+from ..errors import InputError
 from ..io.atomic import publish_dir, replace_file, write_synced
 from ..splat.gaussians import GaussianMap
 from ..splat.ply import PlyError, parse_ply, ply_bytes
@@ -42,7 +43,7 @@ PNG_MAGIC, JPEG_MAGIC = b"\x89PNG", b"\xff\xd8"
 IMAGE_MAGIC = (PNG_MAGIC, JPEG_MAGIC)
 
 
-class FlightFormatError(ValueError):
+class FlightFormatError(InputError):
     """A flight folder, submap or file that is not valid; the message names the file."""
 
     def __init__(self, path: str | Path, message: str) -> None:

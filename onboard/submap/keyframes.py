@@ -16,11 +16,12 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
+from ..errors import InputError
 from ..frontend.keyframe_record import KeyframeRecord
 from ..io.npz import npz_bytes, read_npz
 
 
-class KeyframeDatabaseError(ValueError):
+class KeyframeDatabaseError(InputError):
     """Bytes that are not a readable keyframe database (the message says what is wrong)."""
 
 

@@ -8,7 +8,7 @@ from typing import Callable, Iterator, Optional
 
 import numpy as np
 
-from onboard.config import Config
+from onboard.config import Config, ConfigError
 from onboard.geometry.se3 import interpolate_poses
 from onboard.io.frames import StereoFrame, StereoSequence
 from onboard.io.mcap_log import McapLogWriter
@@ -26,7 +26,7 @@ class StereoSimulator(StereoSequence):
     def __init__(self, cfg: Config):
         super().__init__()
         if cfg.sim is None:
-            raise ValueError(f"{cfg.source}: no 'sim' section: not a simulator config")
+            raise ConfigError(f"{cfg.source}: no 'sim' section: not a simulator config")
         self.cfg = cfg
         self.calibration = cfg.rig.calibration
         self.channels = cfg.rig.channels

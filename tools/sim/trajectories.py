@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from onboard.config import Config, TrajectorySourceConfig
+from onboard.config import Config, ConfigError, TrajectorySourceConfig
 from onboard.geometry.se3 import interpolate_poses, make_pose
 from onboard.io.trajectory_files import (read_euroc_groundtruth, read_kitti_poses, read_kitti_times,
                                           read_tum)
@@ -44,7 +44,7 @@ def _file_poses(cfg: Config, tr: TrajectorySourceConfig) -> tuple[np.ndarray, np
     if tr.T_traj_cam is not None:
         poses = poses @ np.array(tr.T_traj_cam)
     if len(stamps) != len(poses):
-        raise ValueError(f"{path}: {len(poses)} poses but {len(stamps)} time stamps")
+        raise ConfigError(f"{path}: {len(poses)} poses but {len(stamps)} time stamps")
     return stamps, poses
 
 
@@ -110,7 +110,7 @@ def simulated_trajectory(cfg: Config) -> tuple[np.ndarray, np.ndarray, np.ndarra
     query = t0 + np.arange(n, dtype=np.int64) * int(round(1e9 / rate))
     query = query[query <= src_stamps[-1]]
     if len(query) == 0:
-        raise ValueError(f"{tr.path}: start_s={tr.start_s} is past the end of the trajectory")
+        raise ConfigError(f"{tr.path}: start_s={tr.start_s} is past the end of the trajectory")
     poses = interpolate_poses(src_stamps, src_poses, query)
     # The world covers the flown part plus what the camera sees ahead of its last frame.
     span = (src_stamps >= t0 - 5e9) & (src_stamps <= query[-1] + 15e9)
