@@ -27,7 +27,8 @@ class ConfigError(InputError):
 
 
 class _Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
+    # allow_inf_nan=False: .inf / .nan are refused for every number (focal lengths, rates, depth limits...)
+    model_config = ConfigDict(extra="forbid", strict=True, frozen=True, allow_inf_nan=False)
 
 
 # Camera -> body (FRD) for a forward-looking camera: body x (forward) = camera z,
@@ -498,22 +499,46 @@ def _numbers(node: Any) -> Any:
     return node
 
 
+MAX_CONFIG_VALUES = 100_000  # values in a config once YAML aliases are expanded (a real one holds ~300)
+
+
+def _expanded_size(node: Any, memo: dict[int, int]) -> int:
+    """How many values ``node`` holds with every alias expanded (counted once per shared object: no expansion)."""
+    if not isinstance(node, (dict, list)):
+        return 1
+    if id(node) not in memo:
+        memo[id(node)] = MAX_CONFIG_VALUES + 1  # a cycle (a recursive alias) counts as too large
+        children = node.values() if isinstance(node, dict) else node
+        memo[id(node)] = 1 + sum(_expanded_size(c, memo) for c in children)
+    return memo[id(node)]
+
+
 def _yaml(text: str) -> Any:
-    """YAML through ``yaml.safe_load`` (plain data only), exponent numbers made floats."""
-    return _numbers(yaml.safe_load(text))
+    """YAML through ``yaml.safe_load`` (plain data only), exponent numbers made floats; ConfigError-free: raises
+    yaml.YAMLError, or ValueError for a document nested too deeply or holding more than MAX_CONFIG_VALUES values
+    (an alias bomb)."""
+    try:
+        data = yaml.safe_load(text)
+        if _expanded_size(data, {}) > MAX_CONFIG_VALUES:
+            raise ValueError(f"more than {MAX_CONFIG_VALUES} values once its aliases are expanded")
+        return _numbers(data)
+    except RecursionError:
+        raise ValueError("nested too deeply") from None
 
 
 def _read_yaml(path: Path) -> dict[str, Any]:
     try:
-        text = path.read_text()
-    except OSError as e:
-        raise ConfigError(f"{path}: cannot read config file: {e.strerror}") from None
+        text = path.read_text(encoding="utf-8")
+    except (OSError, ValueError) as e:  # missing, not UTF-8, a NUL in the name
+        raise ConfigError(f"{path}: cannot read config file: {getattr(e, 'strerror', None) or e}") from None
     try:
         data = _yaml(text)
     except yaml.YAMLError as e:
         mark = getattr(e, "problem_mark", None)
         where = f" line {mark.line + 1}" if mark is not None else ""
         raise ConfigError(f"{path}:{where}: invalid YAML: {getattr(e, 'problem', e)}") from None
+    except ValueError as e:
+        raise ConfigError(f"{path}: {e}") from None
     if data is None:
         return {}
     if not isinstance(data, dict):
@@ -548,8 +573,9 @@ def parse_override(text: str) -> dict[str, Any]:
         raise ConfigError(f"override {text!r}: expected key.sub=value")
     try:
         value = _yaml(raw) if raw.strip() else None
-    except yaml.YAMLError:
-        raise ConfigError(f"override {text!r}: value is not valid YAML") from None
+    except (yaml.YAMLError, ValueError) as e:
+        why = "value is not valid YAML" if isinstance(e, yaml.YAMLError) else f"value {e}"
+        raise ConfigError(f"override {text[:80]!r}: {why}") from None
     tree: dict[str, Any] = {}
     node = tree
     parts = key.split(".")
@@ -570,6 +596,8 @@ def config_from_dict(data: dict[str, Any], source: str = "<dict>") -> Config:
     """Validate a nested dict into a :class:`Config`; errors name the key and ``source``."""
     try:
         return Config.model_validate({**data, "source": None if source == "<dict>" else source})
+    except RecursionError:
+        raise ConfigError(f"{source}: nested too deeply") from None
     except ValidationError as e:
         lines = []
         for err in e.errors():

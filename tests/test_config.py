@@ -90,3 +90,28 @@ def test_numbers_in_exponent_notation_are_numbers(tmp_path):
                                      "\nmapping:\n  lr_colors: 5e-3\n  iterations: 30\nrig:\n  name: 1e3x\n")
     c = load_config(tmp_path / "c.yaml")
     assert c.mapping.lr_colors == 5e-3 and c.mapping.iterations == 30 and c.rig.name == "1e3x"
+
+
+def test_infinite_numbers_deep_nesting_and_alias_bombs_are_config_errors(tmp_path):
+    import time
+
+    import pytest
+
+    from onboard.config import ConfigError, load_config
+
+    base = REPO / "configs" / "sim_indoor.yaml"
+    for override, what in (("rig.fx=.inf", "finite"), ("stereo.max_depth_m=.nan", "finite"),
+                           ("rig.cx=" + "[" * 3000 + "]" * 3000, "nested too deeply")):
+        with pytest.raises(ConfigError, match=what):
+            load_config(base, [override])
+    bomb = tmp_path / "bomb.yaml"
+    lines = [f"extends: {base}", "a0: &a0 [1, 1, 1, 1, 1, 1, 1, 1]"]
+    lines += [f"a{i}: &a{i} [*a{i - 1}, *a{i - 1}, *a{i - 1}]" for i in range(1, 40)]
+    bomb.write_text("\n".join(lines) + "\n")
+    t0 = time.perf_counter()
+    with pytest.raises(ConfigError, match="aliases are expanded"):
+        load_config(bomb)
+    assert time.perf_counter() - t0 < 2.0
+    (tmp_path / "latin1.yaml").write_bytes(b"rig:\n  name: caf\xe9\n")
+    with pytest.raises(ConfigError, match="latin1.yaml: cannot read"):
+        load_config(tmp_path / "latin1.yaml")

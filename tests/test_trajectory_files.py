@@ -44,3 +44,20 @@ def test_malformed_line_is_named(tmp_path):
     p.write_text("1 0 0 0 0 0 0 0 0 1 0 0\n1 0 0\n")
     with pytest.raises(DatasetError, match=rf"{p}:2: expected 12"):
         read_kitti_poses(p)
+
+
+def test_unsorted_stamps_and_zero_quaternions_are_rejected_naming_the_line(tmp_path):
+    import pytest
+
+    from onboard.io.errors import DatasetError
+    from onboard.io.trajectory_files import read_tum
+
+    (tmp_path / "back.tum").write_text("1.0 0 0 0 0 0 0 1\n2.0 0 0 0 0 0 0 1\n1.5 0 0 0 0 0 0 1\n")
+    with pytest.raises(DatasetError, match="back.tum:3: time stamps must increase"):
+        read_tum(tmp_path / "back.tum")
+    (tmp_path / "zero.tum").write_text("1.0 0 0 0 0 0 0 1\n2.0 0 0 0 0 0 0 0\n")
+    with pytest.raises(DatasetError, match="zero.tum:2: zero quaternion"):
+        read_tum(tmp_path / "zero.tum")
+    (tmp_path / "huge.tum").write_text("1e30 0 0 0 0 0 0 1\n")
+    with pytest.raises(DatasetError, match="huge.tum:1: bad time stamp"):
+        read_tum(tmp_path / "huge.tum")

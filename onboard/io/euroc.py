@@ -7,9 +7,11 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Iterator, Sequence
 
+import cv2
 import numpy as np
 import yaml
 
+from ..errors import InputError
 from ..geometry.camera import PinholeIntrinsics
 from ..geometry.rectify import RawCamera, StereoRectifier
 from ..geometry.se3 import interpolate_poses, is_rigid
@@ -17,7 +19,6 @@ from .errors import DatasetError, read_text_file
 from .frames import StereoFrame, StereoSequence
 from .images import read_image, write_image
 from .trajectory_files import read_euroc_groundtruth, write_euroc_groundtruth
-from ..errors import InputError
 
 
 def read_euroc_sensor(path: Path) -> tuple[RawCamera, np.ndarray]:
@@ -35,9 +36,13 @@ def read_euroc_sensor(path: Path) -> tuple[RawCamera, np.ndarray]:
     except (yaml.YAMLError, KeyError, TypeError, ValueError) as e:
         raise DatasetError(path, f"malformed sensor.yaml: {type(e).__name__}: {e}") from None
     if model != "radial-tangential":
-        raise DatasetError(path, f"distortion model {model!r} is not supported (radial-tangential only)")
+        raise DatasetError(path, f"distortion model {str(model)[:40]!r} is not supported (radial-tangential only)")
     if not is_rigid(T_BS, tol=1e-4):
         raise DatasetError(path, "T_BS is not a rigid transform")
+    if dist.shape not in ((4,), (5,)) or not np.isfinite(dist).all():
+        raise DatasetError(path, f"distortion_coefficients: 4 or 5 finite numbers expected, got shape {dist.shape}")
+    if not (np.isfinite([fu, fv, cu, cv]).all() and fu > 0 and fv > 0 and 0 < w <= 16384 and 0 < h <= 16384):
+        raise DatasetError(path, "intrinsics and resolution must be finite and positive")
     return RawCamera(PinholeIntrinsics(fu, fv, cu, cv, w, h), dist), T_BS
 
 
@@ -50,8 +55,10 @@ def _read_image_list(path: Path) -> dict[int, tuple[str, int]]:
         if not s or s.startswith("#"):
             continue
         parts = [p.strip() for p in s.split(",")]
-        if len(parts) != 2 or not parts[0].isdigit():
+        if len(parts) != 2 or not (parts[0].isascii() and parts[0].isdigit() and len(parts[0]) <= 19):
             raise DatasetError(path, f"expected 'timestamp_ns,filename', got {s[:60]!r}", line=no)
+        if not parts[1] or "\x00" in parts[1] or "/" in parts[1] or "\\" in parts[1] or parts[1] in (".", ".."):
+            raise DatasetError(path, f"bad image file name {parts[1][:60]!r}", line=no)
         out[int(parts[0])] = (parts[1], no)
     return out
 
@@ -72,7 +79,10 @@ class EurocReader(StereoSequence):
         cam0, T_B_c0 = read_euroc_sensor(self.mav0 / "cam0" / "sensor.yaml")
         cam1, T_B_c1 = read_euroc_sensor(self.mav0 / "cam1" / "sensor.yaml")
         self.channels = 1
-        self.rectifier = StereoRectifier(cam0, cam1, np.linalg.inv(T_B_c0) @ T_B_c1)
+        try:
+            self.rectifier = StereoRectifier(cam0, cam1, np.linalg.inv(T_B_c0) @ T_B_c1)
+        except (ValueError, cv2.error) as e:
+            raise DatasetError(self.mav0 / "cam1" / "sensor.yaml", f"cannot rectify the pair: {e}") from None
         self.calibration = self.rectifier.calibration
         self.T_body_rect = T_B_c0 @ self.calibration.T_raw_rect
         left = _read_image_list(self.mav0 / "cam0" / "data.csv")

@@ -7,13 +7,13 @@ from typing import Iterator, Sequence
 
 import numpy as np
 
+from ..errors import InputError
 from ..geometry.camera import PinholeIntrinsics, StereoCalibration
 from ..geometry.se3 import make_pose
 from .errors import DatasetError, read_text_file
 from .frames import StereoFrame, StereoSequence
 from .images import read_image, write_image
-from .trajectory_files import read_kitti_poses, read_kitti_times, write_kitti_poses, write_kitti_times
-from ..errors import InputError
+from .trajectory_files import MAX_STAMP_NS, read_kitti_poses, read_kitti_times, write_kitti_poses, write_kitti_times
 
 
 def read_kitti_calib(path: Path) -> dict[str, np.ndarray]:
@@ -53,10 +53,11 @@ def _stamp_offset_ns(seq_dir: Path) -> int:
     path = seq_dir / "stamp_offset_ns.txt"
     if not path.exists():
         return 0
-    try:
-        return int(path.read_text().strip())
-    except ValueError:
-        raise DatasetError(path, "expected one integer (nanoseconds)", line=1) from None
+    text = read_text_file(path).strip()
+    if not (text.lstrip("-").isascii() and text.lstrip("-").isdigit() and len(text) <= 20
+            and abs(int(text)) <= MAX_STAMP_NS):
+        raise DatasetError(path, "expected one integer (nanoseconds)", line=1)
+    return int(text)
 
 
 class KittiReader(StereoSequence):
@@ -88,6 +89,9 @@ class KittiReader(StereoSequence):
         h, w = read_image(first[0], self.channels).shape[:2]
         # P = K [I | t]: the camera center sits at -K^-1 P[:, 3] in the cam0 frame.
         K = P_l[:, :3]
+        if not (K[1, 1] > 0 and np.isfinite(P_l).all() and np.isfinite(P_r).all()
+                and abs(np.linalg.det(K)) > 1e-9):
+            raise DatasetError(calib_path, f"P{left_cam} is not a camera matrix (focal lengths, finite values)")
         center_l = -np.linalg.solve(K, P_l[:, 3])
         center_r = -np.linalg.solve(K, P_r[:, 3])
         self.calibration = StereoCalibration(PinholeIntrinsics.from_K(K, w, h), float(center_r[0] - center_l[0]),

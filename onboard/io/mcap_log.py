@@ -16,6 +16,7 @@ the MCAP footer (truncated) with an error naming it.
 from __future__ import annotations
 
 import os
+import struct
 from pathlib import Path
 from typing import Iterator, Optional
 
@@ -28,13 +29,15 @@ from google.protobuf.message import DecodeError
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap_protobuf.writer import Writer
+from zstandard import ZstdError
 
+from ..errors import InputError
 from ..geometry.camera import PinholeIntrinsics, StereoCalibration
 from ..geometry.se3 import make_pose, quat_to_rot, rot_to_quat
 from .errors import DatasetError, log
 from .frames import StereoFrame, StereoSequence
 from .images import decode_image, encode_png, image_channels
-from ..errors import InputError
+from .trajectory_files import MAX_STAMP_NS
 
 LEFT_IMAGE, RIGHT_IMAGE = "/camera/left/image", "/camera/right/image"
 LEFT_CALIB, RIGHT_CALIB = "/camera/left/calibration", "/camera/right/calibration"
@@ -165,6 +168,12 @@ def _check_complete(path: Path) -> None:
         raise DatasetError(path, "truncated MCAP file (no footer): the recording was interrupted")
 
 
+# what a corrupt MCAP file makes the mcap package raise: its own errors, protobuf's, a bad zstd / lz4 chunk (ZstdError,
+# RuntimeError), short records (struct.error, EOFError), absurd lengths or times (OverflowError, ValueError, KeyError)
+CORRUPT = (McapError, DecodeError, OSError, ValueError, EOFError, KeyError, struct.error, OverflowError, RuntimeError,
+           ZstdError)
+
+
 def _decode_image(msg, channels: int, what: str) -> np.ndarray:
     if isinstance(msg, CompressedImage):
         return decode_image(msg.data, channels, what)
@@ -200,15 +209,20 @@ class McapLogReader(StereoSequence):
                     if len(calib) == 2:
                         break
                 self.metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
-        except (McapError, DecodeError, OSError, ValueError) as e:
+        except CORRUPT as e:
             if isinstance(e, DatasetError):
                 raise
-            raise DatasetError(self.path, f"unreadable MCAP: {type(e).__name__}: {e}") from None
+            raise DatasetError(self.path, f"unreadable MCAP: {type(e).__name__}: {str(e)[:120]}") from None
+        if len(calib) < 2:
+            raise DatasetError(self.path, "a calibration channel holds no message")
         left, right = calib[LEFT_CALIB], calib[RIGHT_CALIB]
-        K = np.array(left.K).reshape(3, 3)
-        P_r = np.array(right.P).reshape(3, 4)
-        if K[0, 0] <= 0 or P_r[0, 3] >= 0:
-            raise DatasetError(self.path, "calibration: focal length must be positive and the right "
+        K, P_r = np.array(left.K, np.float64), np.array(right.P, np.float64)
+        if K.shape != (9,) or P_r.shape != (12,):
+            raise DatasetError(self.path, "calibration: K must hold 9 numbers and P 12")
+        K, P_r = K.reshape(3, 3), P_r.reshape(3, 4)
+        if not (np.isfinite(K).all() and np.isfinite(P_r).all() and K[0, 0] > 0 and K[1, 1] > 0 and P_r[0, 0] > 0
+                and P_r[0, 3] < 0 and 0 < left.width <= 16384 and 0 < left.height <= 16384):
+            raise DatasetError(self.path, "calibration: finite positive focal lengths and image size, and the right "
                                           "camera's P must carry Tx = -fx * baseline < 0")
         self.calibration = StereoCalibration(PinholeIntrinsics.from_K(K, left.width, left.height),
                                              float(-P_r[0, 3] / P_r[0, 0]))
@@ -217,14 +231,17 @@ class McapLogReader(StereoSequence):
 
     def _first_image_channels(self) -> int:
         """Channels of the first left image, for logs written by other tools (1 when unknown)."""
-        with open(self.path, "rb") as f:
-            for schema, _, message in make_reader(f).iter_messages(topics=[LEFT_IMAGE]):
-                cls = _SCHEMAS.get(schema.name) if schema is not None else None
-                if cls is RawImage:
-                    return 3 if RawImage.FromString(message.data).encoding == "rgb8" else 1
-                if cls is CompressedImage:
-                    return image_channels(CompressedImage.FromString(message.data).data)
-                break
+        try:
+            with open(self.path, "rb") as f:
+                for schema, _, message in make_reader(f).iter_messages(topics=[LEFT_IMAGE]):
+                    cls = _SCHEMAS.get(schema.name) if schema is not None else None
+                    if cls is RawImage:
+                        return 3 if RawImage.FromString(message.data).encoding == "rgb8" else 1
+                    if cls is CompressedImage:
+                        return image_channels(CompressedImage.FromString(message.data).data)
+                    break
+        except CORRUPT as e:
+            raise DatasetError(self.path, f"unreadable MCAP: {type(e).__name__}: {str(e)[:120]}") from None
         return 1
 
     def __len__(self) -> int:
@@ -254,8 +271,9 @@ class McapLogReader(StereoSequence):
                         pending[channel.topic] = cls.FromString(message.data)
                     except DecodeError:
                         pending[channel.topic] = DatasetError(self.path, f"{channel.topic} at {stamp}: bad protobuf")
-            except McapError as e:
-                raise DatasetError(self.path, f"corrupt MCAP after {index} frames: {e}") from None
+            except CORRUPT as e:
+                raise DatasetError(self.path, f"corrupt MCAP after {index} frames: {type(e).__name__}: "
+                                              f"{str(e)[:120]}") from None
         if stamp is not None:
             frame = self._assemble(index, stamp, pending)
             if frame is not None:
@@ -263,6 +281,9 @@ class McapLogReader(StereoSequence):
 
     def _assemble(self, index: int, stamp: int, msgs: dict[str, object]) -> Optional[StereoFrame]:
         where = f"{self.path}: frame at {stamp} ns"
+        if stamp > MAX_STAMP_NS:
+            self.skipped.add(f"{where}: time out of range")
+            return None
         if LEFT_IMAGE not in msgs or RIGHT_IMAGE not in msgs:
             self.skipped.add(f"{where}: {'left' if LEFT_IMAGE not in msgs else 'right'} image missing")
             return None
@@ -281,9 +302,10 @@ class McapLogReader(StereoSequence):
             return None
         T = None
         if GT_POSE in msgs:
-            p = msgs[GT_POSE].pose
-            T = make_pose(quat_to_rot([p.orientation.w, p.orientation.x, p.orientation.y, p.orientation.z]),
-                          [p.position.x, p.position.y, p.position.z])
+            T = _pose_of(msgs[GT_POSE].pose)
+            if T is None:
+                self.skipped.add(f"{where}: ground-truth pose is not finite or its quaternion is zero")
+                return None
         depth = None
         if GT_DEPTH in msgs:
             d = msgs[GT_DEPTH]
@@ -297,6 +319,15 @@ class McapLogReader(StereoSequence):
         return StereoFrame(index, stamp, left, right, self.calibration, T, depth)
 
 
+def _pose_of(p) -> Optional[np.ndarray]:
+    """A protobuf Pose as T (4, 4); None when not finite or its quaternion is zero."""
+    q = np.array([p.orientation.w, p.orientation.x, p.orientation.y, p.orientation.z])
+    t = np.array([p.position.x, p.position.y, p.position.z])
+    if not (np.isfinite(q).all() and np.isfinite(t).all()) or np.linalg.norm(q) < 1e-6:
+        return None
+    return make_pose(quat_to_rot(q), t)
+
+
 def read_ground_truth(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """Ground-truth poses of a log without decoding images: (stamps_ns (N,), T_world_cam (N, 4, 4))."""
     path = Path(path)
@@ -305,12 +336,16 @@ def read_ground_truth(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     try:
         with open(path, "rb") as f:
             for _, _, message in make_reader(f).iter_messages(topics=[GT_POSE], log_time_order=True):
-                p = PoseInFrame.FromString(message.data).pose
+                T = _pose_of(PoseInFrame.FromString(message.data).pose)
+                if T is None or message.log_time > MAX_STAMP_NS:
+                    raise DatasetError(path, f"{GT_POSE} at {message.log_time}: not finite, a zero quaternion or "
+                                             f"a time out of range")
                 stamps.append(message.log_time)
-                poses.append(make_pose(quat_to_rot([p.orientation.w, p.orientation.x, p.orientation.y,
-                                                    p.orientation.z]), [p.position.x, p.position.y, p.position.z]))
-    except (McapError, DecodeError) as e:
-        raise DatasetError(path, f"unreadable MCAP: {type(e).__name__}: {e}") from None
+                poses.append(T)
+    except CORRUPT as e:
+        if isinstance(e, DatasetError):
+            raise
+        raise DatasetError(path, f"unreadable MCAP: {type(e).__name__}: {str(e)[:120]}") from None
     if not stamps:
         raise DatasetError(path, f"no {GT_POSE} messages: the log has no ground truth")
     return np.array(stamps, dtype=np.int64), np.array(poses)

@@ -3,12 +3,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from ..errors import InputError
 from .errors import DatasetError
 from .euroc import EurocReader
 from .frames import StereoSequence
 from .kitti import KittiReader
 from .mcap_log import McapLogReader
-from ..errors import InputError
 
 KINDS = ("auto", "mcap", "kitti", "euroc")
 

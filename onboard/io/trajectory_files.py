@@ -7,9 +7,11 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import InputError
 from ..geometry.se3 import make_pose, orthonormalize, quat_to_rot, rot_to_quat
 from .errors import DatasetError, read_text_file
-from ..errors import InputError
+
+MAX_STAMP_NS = 2 ** 62  # +-146 years around the epoch: any real clock; int64 arithmetic stays safe
 
 
 def _rows(path: Path, n_min: int, sep: str | None) -> list[tuple[int, list[float], list[str]]]:
@@ -33,28 +35,44 @@ def _rows(path: Path, n_min: int, sep: str | None) -> list[tuple[int, list[float
     return rows
 
 
+def _in_range(ns: int, text: str, path: Path, line: int) -> int:
+    if not -MAX_STAMP_NS <= ns <= MAX_STAMP_NS:
+        raise DatasetError(path, f"time stamp {text[:30]!r} out of range", line=line)
+    return ns
+
+
 def _seconds_to_ns(text: str, path: Path, line: int) -> int:
     """Exact decimal seconds -> integer nanoseconds (no float rounding of large stamps)."""
     try:
-        return int((Decimal(text.strip()) * 1_000_000_000).to_integral_value())
-    except InvalidOperation:
-        raise DatasetError(path, f"bad time stamp {text!r}", line=line) from None
+        return _in_range(int((Decimal(text.strip()) * 1_000_000_000).to_integral_value()), text, path, line)
+    except (InvalidOperation, OverflowError, ValueError):  # not a number, infinite, NaN
+        raise DatasetError(path, f"bad time stamp {text[:30]!r}", line=line) from None
 
 
 def _integer_ns(text: str, path: Path, line: int) -> int:
     """An integer nanosecond stamp (EuRoC); a float notation such as 1.4e18 is accepted exactly."""
     try:
-        return int(Decimal(text.strip()).to_integral_value())
-    except InvalidOperation:
-        raise DatasetError(path, f"bad time stamp {text!r}", line=line) from None
+        return _in_range(int(Decimal(text.strip()).to_integral_value()), text, path, line)
+    except (InvalidOperation, OverflowError, ValueError):
+        raise DatasetError(path, f"bad time stamp {text[:30]!r}", line=line) from None
 
 
 def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """TUM file -> (stamps_ns (N,) int64, poses (N, 4, 4))."""
     rows = _rows(Path(path), 8, None)
     stamps = np.array([_seconds_to_ns(raw[0], path, no) for no, _, raw in rows], dtype=np.int64)
-    poses = np.array([make_pose(quat_to_rot([v[7], v[4], v[5], v[6]]), v[1:4]) for _, v, _ in rows])
+    back = np.nonzero(np.diff(stamps) <= 0)[0]
+    if len(back):
+        raise DatasetError(path, "time stamps must increase (TUM files are in time order)", line=rows[back[0] + 1][0])
+    poses = np.array([make_pose(_rotation([v[7], v[4], v[5], v[6]], path, no), v[1:4]) for no, v, _ in rows])
     return stamps, poses
+
+
+def _rotation(q_wxyz: list[float], path: str | Path, line: int) -> np.ndarray:
+    """The rotation of a quaternion (w, x, y, z) of a file's row; a zero quaternion is an error, not a NaN pose."""
+    if np.linalg.norm(q_wxyz) < 1e-6:
+        raise DatasetError(path, "zero quaternion", line=line)
+    return quat_to_rot(q_wxyz)
 
 
 def write_tum(path: str | Path, stamps_ns: np.ndarray, poses: np.ndarray) -> None:
@@ -99,7 +117,7 @@ def read_euroc_groundtruth(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """EuRoC state_groundtruth_estimate0/data.csv -> (stamps_ns (N,), T_world_body (N, 4, 4))."""
     rows = _rows(Path(path), 8, ",")
     stamps = np.array([_integer_ns(raw[0], path, no) for no, _, raw in rows], dtype=np.int64)
-    poses = np.array([make_pose(quat_to_rot(v[4:8]), v[1:4]) for _, v, _ in rows])
+    poses = np.array([make_pose(_rotation(v[4:8], path, no), v[1:4]) for no, v, _ in rows])
     order = np.argsort(stamps, kind="stable")
     stamps, poses = stamps[order], poses[order]
     keep = np.concatenate([[True], np.diff(stamps) > 0])
@@ -123,15 +141,15 @@ def detect_format(path: str | Path) -> str:
     if path.suffix == ".mcap":
         return "mcap"
     try:
-        with open(path) as f:
+        with open(path, encoding="utf-8") as f:
             for line in f:
                 s = line.strip()
                 if s and not s.startswith("#"):
                     break
             else:
                 raise DatasetError(path, "empty trajectory file")
-    except OSError as e:
-        raise DatasetError(path, f"cannot read: {e.strerror}") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise DatasetError(path, f"cannot read: {getattr(e, 'strerror', None) or e}") from None
     if "," in s:
         return "euroc"
     n = len(s.split())

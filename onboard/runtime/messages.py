@@ -147,8 +147,8 @@ def encode_status(status: dict) -> bytes:
 def decode_status(data: bytes) -> dict:
     try:
         obj = json.loads(data.decode())
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise MessageError(f"status: not JSON: {e}") from None
+    except (ValueError, RecursionError) as e:  # not UTF-8, not JSON, 5000-digit integers, nested too deep
+        raise MessageError(f"status: not JSON: {type(e).__name__}: {str(e)[:80]}") from None
     if not isinstance(obj, dict) or obj.get("version") != VERSION:
         raise MessageError(f"status: expected a JSON object with version {VERSION}")
     return obj

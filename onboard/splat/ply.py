@@ -79,6 +79,8 @@ def _parse_header(path, data: bytes) -> tuple[int, list[tuple[str, str]], int]:
         elif parts[:1] == ["property"] and in_vertex:
             if len(parts) != 3:
                 raise PlyError(path, f"unsupported property line {line!r}")
+            if any(name == parts[2] for name, _ in props):
+                raise PlyError(path, f"property {parts[2][:40]!r} appears twice")
             props.append((parts[2], parts[1]))
     if count is None:
         raise PlyError(path, "no vertex element")
@@ -112,8 +114,9 @@ def parse_ply(data: bytes, path: str | Path = "<bytes>", isotropic: bool | None 
     if bad:
         raise PlyError(path, f"properties {bad} must be float32")
     expected = offset + count * dtype.itemsize
-    if len(data) < expected:
-        raise PlyError(path, f"truncated: {count} vertices need {expected} bytes, the file has {len(data)}")
+    if len(data) != expected:
+        what = "truncated" if len(data) < expected else "trailing bytes"
+        raise PlyError(path, f"{what}: {count} vertices need {expected} bytes, the file has {len(data)}")
     rows = np.frombuffer(data, dtype=dtype, count=count, offset=offset)
     values = np.stack([rows[f] for f in FLOAT_FIELDS if not f.startswith("n")], axis=1)
     if not np.isfinite(values).all():
