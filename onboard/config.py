@@ -513,10 +513,38 @@ def _expanded_size(node: Any, memo: dict[int, int]) -> int:
     return memo[id(node)]
 
 
+MAX_CONFIG_NESTING = 64  # flow brackets deep ([ or {); a real config nests 4
+
+
+def _flow_depth(text: str) -> int:
+    """The deepest nesting of YAML flow brackets outside quotes and comments (checked before parsing: PyYAML
+    takes seconds, then recurses out of the stack, on thousands of nested brackets)."""
+    depth = deepest = 0
+    quote = None
+    for line in text.splitlines():
+        for c in line:
+            if quote:
+                quote = None if c == quote else quote
+            elif c in "'\"":
+                quote = c
+            elif c == "#":
+                break
+            elif c in "[{":
+                depth += 1
+                deepest = max(deepest, depth)
+            elif c in "]}":
+                depth = max(depth - 1, 0)
+        if quote == "'":
+            quote = None
+    return deepest
+
+
 def _yaml(text: str) -> Any:
     """YAML through ``yaml.safe_load`` (plain data only), exponent numbers made floats; ConfigError-free: raises
     yaml.YAMLError, or ValueError for a document nested too deeply or holding more than MAX_CONFIG_VALUES values
     (an alias bomb)."""
+    if _flow_depth(text) > MAX_CONFIG_NESTING:
+        raise ValueError("nested too deeply")
     try:
         data = yaml.safe_load(text)
         if _expanded_size(data, {}) > MAX_CONFIG_VALUES:

@@ -171,12 +171,14 @@ def _check_complete(path: Path) -> None:
 # what a corrupt MCAP file makes the mcap package raise: its own errors, protobuf's, a bad zstd / lz4 chunk (ZstdError,
 # RuntimeError), short records (struct.error, EOFError), absurd lengths or times (OverflowError, ValueError, KeyError)
 CORRUPT = (McapError, DecodeError, OSError, ValueError, EOFError, KeyError, struct.error, OverflowError, RuntimeError,
-           ZstdError)
+           ZstdError, MemoryError)  # MemoryError: a forged record length the reader tries to allocate
 
 
 def _decode_image(msg, channels: int, what: str) -> np.ndarray:
     if isinstance(msg, CompressedImage):
         return decode_image(msg.data, channels, what)
+    if not isinstance(msg, RawImage):
+        raise DatasetError(what, f"an image channel holds a {type(msg).__name__}")
     n = 3 if msg.encoding == "rgb8" else 1
     if msg.encoding not in ("rgb8", "mono8") or len(msg.data) != msg.width * msg.height * n:
         raise DatasetError(what, f"raw image {msg.width}x{msg.height} {msg.encoding!r} with {len(msg.data)} bytes")
@@ -301,13 +303,16 @@ class McapLogReader(StereoSequence):
             self.skipped.add(f"{where}: image size {left.shape[:2]}/{right.shape[:2]}, calibration says {size}")
             return None
         T = None
+        if GT_POSE in msgs and not isinstance(msgs[GT_POSE], PoseInFrame):
+            self.skipped.add(f"{where}: {GT_POSE} holds a {type(msgs[GT_POSE]).__name__}")
+            return None
         if GT_POSE in msgs:
             T = _pose_of(msgs[GT_POSE].pose)
             if T is None:
                 self.skipped.add(f"{where}: ground-truth pose is not finite or its quaternion is zero")
                 return None
         depth = None
-        if GT_DEPTH in msgs:
+        if GT_DEPTH in msgs and isinstance(msgs[GT_DEPTH], RawImage):
             d = msgs[GT_DEPTH]
             if d.encoding == "16UC1" and len(d.data) == d.width * d.height * 2:
                 depth = np.frombuffer(d.data, "<u2").reshape(d.height, d.width).astype(np.float32) / 1000.0

@@ -5,10 +5,10 @@ Each flight is rendered (or reused), flown once through the main job's flight pa
 process with its mapping process, fed in real time over Zenoh; the flight folder it writes is what a drone uploads)
 and then closed ``--runs`` times:
 
-- ``urban``: the urban drive along the whole KITTI 00 path (4541 frames at 10 Hz, 640x480, 3.7 km; the real
+- ``urban``: the urban drive along the whole KITTI 00 path (4541 frames at 10 Hz, 320x240, 3.6 km; the real
   trajectory revisits its streets many times);
 - ``indoor``: the indoor flight around the simulator's procedural loop (an 8 m rounded square at 1 m/s, 1.5 m up,
-  twice round: 1200 frames at 20 Hz, 640x480).
+  twice round: 1200 frames at 20 Hz, 320x240).
 
 Prints per flight and run: loops accepted, false loops (off by > 1 m or 5 deg from the ground truth's relative pose),
 recall (revisits within 5 m and 30 deg with an accepted loop), ATE RMSE of the keyframes before / after; the
@@ -32,13 +32,16 @@ from onboard.config import load_config
 from onboard.geometry.se3 import interpolate_poses
 from onboard.io.mcap_log import read_ground_truth
 from onboard.submap.format import read_flight
+from tools.bench.store import SMALL
 from tools.main_job import SilentProgress, fly_flight, render_or_reuse
 
 REPO = Path(__file__).resolve().parents[2]
 OUT = REPO / "runs" / "bench_loops"
+# 320x240 (the store benchmark's flights): at 640x480 the mapping process maps one mapping keyframe in seven on
+# these 2 cores, and only mapped keyframes enter the keyframe database loop closure searches
 FLIGHTS = {
-    "urban": ("sim_urban.yaml", ["sim.trajectory.num_frames=4541"]),
-    "indoor": ("sim_indoor.yaml", ["sim.trajectory.kind=loop", "sim.trajectory.size_m=8.0",
+    "urban": ("sim_urban.yaml", [*SMALL["urban"], "sim.trajectory.num_frames=4541"]),
+    "indoor": ("sim_indoor.yaml", [*SMALL["indoor"], "sim.trajectory.kind=loop", "sim.trajectory.size_m=8.0",
                                    "sim.trajectory.speed_mps=1.0", "sim.trajectory.altitude_m=1.5",
                                    "sim.trajectory.num_frames=1200"]),
 }
