@@ -54,19 +54,28 @@ def test_keyframes_reach_the_mapping_process_and_corrections_come_back(scene, tm
     np.testing.assert_allclose(submap.keyframes.T_world_cam, [o.T_world_cam for o in outcomes], atol=1e-12)
 
 
-def test_a_full_backlog_drops_the_oldest_and_counts_it(scene):
-    mapping = LiveMapping(_cfg("gs.live_backlog=1", "mapping.iterations=30"))
+def test_a_full_backlog_maps_the_newest_and_catalogues_the_others(scene, tmp_path):
+    """Keyframes the mapping has no time for are not mapped but still enter the keyframe database (loop closure)."""
+    cfg = _cfg("gs.live_backlog=1", "mapping.iterations=30")
+    open_flight(tmp_path / "flight", cfg)
+    mapping = LiveMapping(cfg, tmp_path / "flight")
     try:
         records = [rendered_record(scene, pose(0.01 * i), i) for i in range(6)]
-        for r in records:  # far faster than the process maps: one in work, one waiting, the rest dropped
+        for r in records:  # far faster than the process maps: one in work, one waiting to be mapped
             mapping.submit(r)
         status = mapping.status()
-        assert status["submitted"] == 6 and status["dropped_backlog"] >= 3 and status["waiting"] <= 1
+        assert status["submitted"] == 6 and status["dropped_backlog"] >= 3
         outcomes = _wait_for(mapping, 6 - status["dropped_backlog"])
         assert len(outcomes) == 6 - status["dropped_backlog"]
-        assert outcomes[-1].index == 5  # the newest always gets through
+        assert outcomes[-1].index == 5  # the newest is always mapped
     finally:
         mapping.close()
+    final = mapping.status()
+    assert final["catalogued"] == final["dropped_backlog"] and final["dropped_catalogue"] == 0
+    (submap,) = validate_flight(tmp_path / "flight")
+    assert submap.keyframes.ids.tolist() == [0, 1, 2, 3, 4, 5]  # every keyframe is in the database
+    mapped = {o.index for o in outcomes}
+    assert set(np.unique(submap.gaussians.keyframe_ids.numpy()).tolist()) <= mapped
 
 
 def test_a_dead_mapping_process_is_reported_and_submitting_goes_on(scene):

@@ -170,7 +170,7 @@ def _cmd_onboard(a) -> int:
         f = st["frames"]
         m = st.get("mapping")
         mapping = "" if m is None else (f"; map: {m['processed']} of {m['submitted']} mapping keyframes, "
-                                        f"{m['dropped_backlog']} dropped, {m['gaussians']} Gaussians in submap "
+                                        f"{m['dropped_backlog']} only catalogued, {m['gaussians']} Gaussians in submap "
                                         f"{m['submap']}")
         print(f"onboard: {st['tracking']}; frames received {f['received']}, processed {f['processed']}, dropped "
               f"{f['dropped_queue']}, skipped {sum(f[k] for k in OnboardProcess.SKIP_KINDS)}; latency p50 "

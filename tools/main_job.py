@@ -291,8 +291,8 @@ def _map_rows(s: dict) -> list[str]:
         parts = [f"{sm['id']}: {sm['keyframes']} keyframes, {sm['gaussians']} Gaussians" for sm in f.get("submaps", [])]
         stored = f"{len(parts)} submap{'' if len(parts) == 1 else 's'}, {f.get('mb', 0)} MB, all valid " \
             f"({'; '.join(parts)}) in {f.get('dir')}"
-    return [f"| mapping keyframes mapped / offered (dropped from the backlog) | {m['processed']} / {m['submitted']} "
-            f"({kept:.0f} %; {m['dropped_backlog']} dropped) |",
+    return [f"| mapping keyframes mapped / offered (the others only catalogued) | {m['processed']} / "
+            f"{m['submitted']} ({kept:.0f} %; {m['dropped_backlog']} catalogued) |",
             f"| GS tracking: tracked / rejected / skipped | {m['tracked']} / {m['rejected']} / {m['skipped']} |",
             f"| flight folder | {stored} |"]
 

@@ -165,7 +165,38 @@ class GaussianSlam:
         timings["seed"], timings["map"] = step.seed_s, step.optimise_s
         tracked = result is not None and result.accepted
         submap_id = self.submap.submap_id
+        closed, boundary_step = self._add_to_submap(record, view, tracked, timings)
+        step = boundary_step or step
+        self.gaussian_counts.append((record.index, step.gaussians))
+        reason = "" if result is None else result.reason
+        if result is None:
+            reason = "first keyframe" if len(self.outcomes) == 0 else "empty map"
+        return self._keep(KeyframeOutcome(record.index, record.stamp_ns, record.T_world_cam, prior, view.T_world_cam,
+                                          tracked, False, reason, matches, step.gaussians, step.seeded, timings,
+                                          0 if result is None else result.iterations, submap_id, closed))
+
+    def catalogue(self, record: KeyframeRecord) -> KeyframeOutcome:
+        """A mapping keyframe the mapping had no time for: into the submap's keyframe database (for loop closure) at
+        its prior pose, neither tracked nor mapped (a skipped outcome, reason ``not mapped``)."""
+        prior = self._prior(record)
+        problem = self._check(record)
+        if problem:
+            return self._keep(KeyframeOutcome(record.index, record.stamp_ns, record.T_world_cam, prior, prior, False,
+                                              True, problem, 0, len(self.mapper), 0, {}))
+        view = MappingView.from_record(record, self.intrinsics, self.cfg.gs.render_scale, self.cfg.mapping.seed_max_depth_m)
+        view.T_world_cam = prior
+        submap_id = self.submap.submap_id
+        timings: dict[str, float] = {}
+        closed, _ = self._add_to_submap(record, view, False, timings)
+        return self._keep(KeyframeOutcome(record.index, record.stamp_ns, record.T_world_cam, prior, prior, False, True,
+                                          "not mapped", 0, len(self.mapper), 0, timings, 0, submap_id, closed))
+
+    def _add_to_submap(self, record: KeyframeRecord, view: MappingView, tracked: bool,
+                       timings: dict) -> tuple[bool, Optional[MappingStep]]:
+        """The keyframe into the active submap's database; when that closes the submap, the next starts from it
+        (seeded afresh: its mapping step is returned). Returns (closed, that step)."""
         self.submap.add(self._entry(record, view.T_world_cam, tracked), self._image(record))
+        step = None
         closed = self.submap.length_m > self.cfg.submap.length_m
         if closed:
             t = time.perf_counter()
@@ -177,13 +208,7 @@ class GaussianSlam:
         f = record.features
         self._previous = _Previous(Features(f.keypoints, f.scores, f.descriptors, f.image_size), record.T_world_cam,
                                    view.T_world_cam, view, record.reset_counter)
-        self.gaussian_counts.append((record.index, step.gaussians))
-        reason = "" if result is None else result.reason
-        if result is None:
-            reason = "first keyframe" if len(self.outcomes) == 0 else "empty map"
-        return self._keep(KeyframeOutcome(record.index, record.stamp_ns, record.T_world_cam, prior, view.T_world_cam,
-                                          tracked, False, reason, matches, step.gaussians, step.seeded, timings,
-                                          0 if result is None else result.iterations, submap_id, closed))
+        return closed, step
 
     # -- submaps ------------------------------------------------------------------------------
     def _entry(self, record: KeyframeRecord, T_world_cam: np.ndarray, tracked: bool) -> KeyframeEntry:

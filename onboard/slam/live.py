@@ -4,7 +4,9 @@ never delay the frame path).
 
 The live hand-over is a ``multiprocessing`` pipe carrying bytes only, never pickles: a mapping keyframe goes as its
 :class:`KeyframeRecord` archive, an outcome comes back as JSON. Keyframes wait in a backlog of ``gs.live_backlog``;
-when it is full the oldest waiting one is dropped and counted. If the mapping process dies, the odometry goes on
+when it is full the oldest waiting one is not mapped but only catalogued: its entry goes into the submap's keyframe
+database (loop closure needs every keyframe; cataloguing costs milliseconds) and it is counted (``dropped_backlog``:
+not mapped). Beyond ``CATALOGUE_BACKLOG`` more waiting, the oldest is dropped outright (``dropped_catalogue``). If the mapping process dies, the odometry goes on
 uncorrected and the status says so.
 
 With a flight folder (opened by ``onboard.submap.store.open_flight``), the closed submaps are written into it where
@@ -34,7 +36,8 @@ from .gaussian_slam import GaussianSlam, KeyframeOutcome
 
 log = logging.getLogger(__name__)
 
-_KEYFRAME, _FINISH, _QUIT = b"K", b"F", b"Q"
+_KEYFRAME, _CATALOGUE, _FINISH, _QUIT = b"K", b"C", b"F", b"Q"
+CATALOGUE_BACKLOG = 32  # keyframes waiting to be catalogued at most (each takes milliseconds in the mapping process)
 _READY, _OUTCOME, _FINISHED, _ERROR = b"R", b"O", b"D", b"E"
 
 
@@ -42,7 +45,9 @@ class _Counts:
     def __init__(self) -> None:
         self.submitted = 0
         self.processed = 0
-        self.dropped_backlog = 0
+        self.dropped_backlog = 0  # not mapped (catalogued only, when the live mapping is behind)
+        self.catalogued = 0
+        self.dropped_catalogue = 0
         self.tracked = 0
         self.rejected = 0
         self.skipped = 0
@@ -164,8 +169,9 @@ def _worker(conn, config_json: str, flight_dir: Optional[str]) -> None:
             return
         kind, body = message[:1], message[1:]
         try:
-            if kind == _KEYFRAME:
-                outcome = slam.process(KeyframeRecord.from_bytes(body))
+            if kind in (_KEYFRAME, _CATALOGUE):
+                record = KeyframeRecord.from_bytes(body)
+                outcome = slam.process(record) if kind == _KEYFRAME else slam.catalogue(record)
                 reply = {"outcome": outcome.to_json(), "submap": slam.submap.submap_id,
                          "store": None if store is None else store.status()}
                 conn.send_bytes(_OUTCOME + json.dumps(reply).encode())
@@ -203,7 +209,7 @@ class LiveMapping:
             self._process.join(5)
             raise RuntimeError(f"the mapping process did not start within {cfg.gs.live_start_timeout_s:g} s (exit code "
                                f"{self._process.exitcode}; its error is above); gs.enabled=false runs without the map")
-        self._pending: collections.deque[KeyframeRecord] = collections.deque()
+        self._pending: collections.deque[list] = collections.deque()  # [record, map it]
         self._outcomes: list[KeyframeOutcome] = []
         self._lock = threading.Condition()
         self._closing = False
@@ -213,13 +219,18 @@ class LiveMapping:
         self._link.start()
 
     def submit(self, record: KeyframeRecord) -> None:
-        """Hand a mapping keyframe over; when ``gs.live_backlog`` are waiting already, the oldest is dropped."""
+        """Hand a mapping keyframe over; when ``gs.live_backlog`` wait to be mapped already, the oldest of them will
+        only be catalogued (see the module docstring)."""
         with self._lock:
             self.counts.submitted += 1
-            if len(self._pending) >= self.cfg.gs.live_backlog:
-                self._pending.popleft()
+            to_map = [item for item in self._pending if item[1]]
+            if len(to_map) >= self.cfg.gs.live_backlog:
+                to_map[0][1] = False
                 self.counts.dropped_backlog += 1
-            self._pending.append(record)
+            if len(self._pending) - len(to_map) >= CATALOGUE_BACKLOG:
+                del self._pending[next(i for i, item in enumerate(self._pending) if not item[1])]
+                self.counts.dropped_catalogue += 1
+            self._pending.append([record, True])
             self._lock.notify()
 
     def take_outcomes(self) -> list[KeyframeOutcome]:
@@ -235,10 +246,10 @@ class LiveMapping:
                     self._lock.wait(0.5)
                 if not self._pending:
                     return
-                record = self._pending.popleft()
+                record, map_it = self._pending.popleft()
             t = time.perf_counter()
             try:
-                self._conn.send_bytes(_KEYFRAME + record.to_bytes())
+                self._conn.send_bytes((_KEYFRAME if map_it else _CATALOGUE) + record.to_bytes())
                 reply = self._conn.recv_bytes()
             except (EOFError, OSError, BrokenPipeError) as e:
                 self._fail(f"the mapping process is gone ({type(e).__name__})")
@@ -247,8 +258,11 @@ class LiveMapping:
                 message = json.loads(reply[1:])
                 outcome = KeyframeOutcome.from_json(message["outcome"])
                 with self._lock:
-                    self.counts.add(outcome, time.perf_counter() - t)
-                    self._outcomes.append(outcome)
+                    if map_it:
+                        self.counts.add(outcome, time.perf_counter() - t)
+                        self._outcomes.append(outcome)
+                    else:  # its pose is the prior: nothing to correct the odometry with
+                        self.counts.catalogued += 1
                     self.store_status, self.submap_id = message["store"], message["submap"]
             else:
                 self._errors += 1
