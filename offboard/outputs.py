@@ -59,9 +59,12 @@ def plot_loops(result: OffboardResult, path: Path, ground_truth_aligned: Optiona
         ax.plot(ground_truth_aligned[:, a], ground_truth_aligned[:, b], "k-", lw=1.5, label="ground truth")
     ax.plot(before[:, a], before[:, b], "-", color="tab:orange", lw=1.0, label="onboard")
     ax.plot(after[:, a], after[:, b], "-", color="tab:blue", lw=1.2, label="after loop closure")
-    for n, lp in enumerate(result.accepted):
-        ax.plot(after[[lp.query, lp.match], a], after[[lp.query, lp.match], b], "-", color="tab:green", lw=0.8,
-                alpha=0.7, label="loops" if n == 0 else None)
+    for n, lp in enumerate(result.accepted):  # before: the two ends apart (the drift); after: one place
+        ax.plot(before[[lp.query, lp.match], a], before[[lp.query, lp.match], b], "-", color="tab:green", lw=0.6,
+                alpha=0.6, label="loops (onboard poses)" if n == 0 else None)
+    if result.accepted:
+        q = [lp.query for lp in result.accepted]
+        ax.plot(after[q, a], after[q, b], "o", color="tab:green", ms=4, label="loops (after)")
     ax.plot(after[0, a], after[0, b], "go")
     ax.set_xlabel(f"{'xyz'[a]} [m]")
     ax.set_ylabel(f"{'xyz'[b]} [m]")
