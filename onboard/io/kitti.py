@@ -94,6 +94,9 @@ class KittiReader(StereoSequence):
             raise DatasetError(calib_path, f"P{left_cam} is not a camera matrix (focal lengths, finite values)")
         center_l = -np.linalg.solve(K, P_l[:, 3])
         center_r = -np.linalg.solve(K, P_r[:, 3])
+        if not center_r[0] - center_l[0] > 1e-6:
+            raise DatasetError(calib_path, f"P{right_cam} puts the right camera {center_r[0] - center_l[0]:.3g} m "
+                                           f"right of the left one: the baseline must be positive")
         self.calibration = StereoCalibration(PinholeIntrinsics.from_K(K, w, h), float(center_r[0] - center_l[0]),
                                              T_raw_rect=make_pose(t=center_l))
         self.stamps_ns = read_kitti_times(self.seq_dir / "times.txt") + _stamp_offset_ns(self.seq_dir)
