@@ -16,6 +16,7 @@ the mapping runs, and :meth:`close` writes the last one and marks the flight com
 from __future__ import annotations
 
 import collections
+import dataclasses
 import json
 import logging
 import multiprocessing
@@ -247,6 +248,8 @@ class LiveMapping:
                 if not self._pending:
                     return
                 record, map_it = self._pending.popleft()
+            if not map_it:  # cataloguing reads no dense descriptor map: the biggest part of a record, not sent
+                record = dataclasses.replace(record, features=dataclasses.replace(record.features, descriptor_map=None))
             t = time.perf_counter()
             try:
                 self._conn.send_bytes((_KEYFRAME if map_it else _CATALOGUE) + record.to_bytes())
