@@ -134,8 +134,11 @@ def _run(tmp_path, frames_or_payloads, zport, mport, pause=0.12, *extra, process
 
 def test_frames_in_poses_out_match_the_estimator_and_the_log(tmp_path, flight):
     frames = flight[:16]
+    # every pose is compared here: none withheld as stale when a cold start makes the first frame slow (staleness
+    # has its own test)
     cfg, final, listener, statuses, process = _run(tmp_path, [_frame_bytes(f) for f in frames], ZENOH_PORT,
-                                                   MAVLINK_PORT, process_type=_ThreadRecordingProcess)
+                                                   MAVLINK_PORT, 0.12, "mavlink.max_age_ms=5000",
+                                                   process_type=_ThreadRecordingProcess)
     odo = listener.of_type("ODOMETRY")
     assert final["frames"]["processed"] == 16 and final["frames"]["dropped_queue"] == 0
     assert len(odo) == 16

@@ -44,8 +44,9 @@ class Drone:
 
 
 def _files(folder):
+    """The flight's files; the drone's own bookkeeping (acknowledgements, resets, a replace in progress) left out."""
     return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*"))
-            if p.is_file() and p.name not in ("uploaded.json", "resets.json")}
+            if p.is_file() and p.name not in ("uploaded.json", "resets.json") and not p.name.endswith(".partial")}
 
 
 @pytest.fixture
