@@ -231,7 +231,8 @@ class GaussianMapConfig(_Section):
     live: bool = Field(default=True, description="the onboard process: tracking and mapping in their own OS process "
                        "at lower priority (false: in the frame's call, offline runs)")
     live_backlog: int = Field(default=2, ge=1, description="mapping keyframes waiting for the mapping process; "
-                              "when full the oldest is dropped (counted)")
+                              "when full the oldest is only catalogued into the keyframe database, not "
+                              "mapped (counted)")
     live_nice: int = Field(default=10, ge=0, le=19, description="the mapping process's nice value")
     live_threads: int = Field(default=1, ge=1, description="numba / torch threads of the mapping process")
     live_mapping_iterations: Optional[int] = Field(default=20, gt=0, description="mapping.iterations in the mapping "

@@ -6,8 +6,8 @@ The live hand-over is a ``multiprocessing`` pipe carrying bytes only, never pick
 :class:`KeyframeRecord` archive, an outcome comes back as JSON. Keyframes wait in a backlog of ``gs.live_backlog``;
 when it is full the oldest waiting one is not mapped but only catalogued: its entry goes into the submap's keyframe
 database (loop closure needs every keyframe; cataloguing costs milliseconds) and it is counted (``dropped_backlog``:
-not mapped). Beyond ``CATALOGUE_BACKLOG`` more waiting, the oldest is dropped outright (``dropped_catalogue``). If the mapping process dies, the odometry goes on
-uncorrected and the status says so.
+not mapped). Beyond ``CATALOGUE_BACKLOG`` more waiting, the oldest is dropped outright (``dropped_catalogue``).
+If the mapping process dies, the odometry goes on uncorrected and the status says so.
 
 With a flight folder (opened by ``onboard.submap.store.open_flight``), the closed submaps are written into it where
 the mapping runs, and :meth:`close` writes the last one and marks the flight complete.
