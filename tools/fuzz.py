@@ -218,13 +218,18 @@ def read_log_folder(work: Path) -> None:
     read_ground_truth(path)
 
 
-def make_kitti(root: Path) -> Path:
-    from tools.convert import convert
+def _converted(to: str) -> Callable[[Path], Path]:
+    """A maker of the 3-frame log converted to a ``to`` folder (kitti or euroc)."""
 
-    log = make_log(root / "log")
-    convert(log / "flight.mcap", root / "kitti", "kitti")
-    shutil.rmtree(log)
-    return root / "kitti"
+    def make(root: Path) -> Path:
+        from tools.convert import convert
+
+        log = make_log(root / "log")
+        convert(log / "flight.mcap", root / to, to)
+        shutil.rmtree(log)
+        return root / to
+
+    return make
 
 
 def read_kitti_folder(work: Path) -> None:
@@ -232,15 +237,6 @@ def read_kitti_folder(work: Path) -> None:
 
     for _ in KittiReader(work, "00"):
         pass
-
-
-def make_euroc(root: Path) -> Path:
-    from tools.convert import convert
-
-    log = make_log(root / "log")
-    convert(log / "flight.mcap", root / "euroc", "euroc")
-    shutil.rmtree(log)
-    return root / "euroc"
 
 
 def read_euroc_folder(work: Path) -> None:
@@ -381,8 +377,8 @@ TARGETS = {t.name: t for t in [
            _folder_case(read_flight_folder, lambda p: mutate_json if p.suffix == ".json" else None)),
     Target("Zenoh messages", make_messages, message_case),
     Target("MCAP log", make_log, _folder_case(read_log_folder)),
-    Target("KITTI folder", make_kitti, _folder_case(read_kitti_folder, _text_files)),
-    Target("EuRoC folder", make_euroc, _folder_case(read_euroc_folder, _text_files)),
+    Target("KITTI folder", _converted("kitti"), _folder_case(read_kitti_folder, _text_files)),
+    Target("EuRoC folder", _converted("euroc"), _folder_case(read_euroc_folder, _text_files)),
     Target("trajectory files", make_trajectories, _folder_case(read_trajectories, _text_files)),
     Target("config file", make_config, _folder_case(read_config, lambda p: mutate_yaml)),
     Target("config overrides", make_config, override_case),
