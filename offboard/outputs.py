@@ -86,7 +86,8 @@ def summary_of(result: OffboardResult, evaluation: Optional[dict] = None) -> dic
            "loop_weights_min": float(result.graph.loop_weights.min()) if len(result.graph.loop_weights) else None,
            "graph": {"error_before": result.graph.error_before, "error_after": result.graph.error_after,
                      "iterations": result.graph.iterations},
-           "seconds": {k: round(v, 3) for k, v in result.seconds.items()}}
+           "seconds": {k: round(v, 3) for k, v in result.seconds.items()},
+           "skipped_submaps": [{"folder": f, "reason": r} for f, r in result.skipped]}
     if evaluation is not None:
         out["ground_truth"] = {k: v for k, v in evaluation.items() if k != "loops"}
     return out
@@ -97,7 +98,9 @@ def _markdown(summary: dict, evaluation: Optional[dict]) -> str:
              f"{summary['submaps']} submaps, {summary['keyframes']} keyframes, {summary['path_m']:.0f} m flown; "
              f"{summary['candidates']} candidates verified, {summary['loops_accepted']} loops accepted "
              f"({summary['loops_refined']} refined by registration into the match's submap).", "",
-             "![trajectory](trajectory.png)", "", "| stage | seconds |", "|---|---|"]
+             "![trajectory](trajectory.png)", ""]
+    lines += [f"Skipped (failed validation): {s['folder']}: {s['reason']}" for s in summary["skipped_submaps"]]
+    lines += ["", "| stage | seconds |", "|---|---|"]
     lines += [f"| {k} | {v:.1f} |" for k, v in summary["seconds"].items()]
     if evaluation is not None:
         g = summary["ground_truth"]

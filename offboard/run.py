@@ -33,7 +33,8 @@ Progress = Callable[[str], None]
 @dataclass
 class OffboardResult:
     """keyframes: the flight's nodes (onboard poses); loops: every verified candidate (accepted or not, one per
-    query at most accepted); graph: the pose graph's solution; submaps: the adjusted submaps; seconds: per stage."""
+    query at most accepted); graph: the pose graph's solution; submaps: the adjusted submaps; seconds: per stage;
+    skipped: (folder, error) of the submaps that failed validation and were left out."""
 
     flight: dict
     cfg: Config
@@ -42,6 +43,7 @@ class OffboardResult:
     graph: GraphResult
     submaps: list[Submap]
     seconds: dict = field(default_factory=dict)
+    skipped: list = field(default_factory=list)
 
     @property
     def accepted(self) -> list[Loop]:
@@ -76,7 +78,8 @@ def close_loops(flight_dir: str | Path, overrides: list[str] | tuple[str, ...] =
                 progress: Progress = lambda _m: None, matcher: Optional[LightGlueMatcher] = None,
                 extractor: Optional[AlikedExtractor] = None,
                 injected: tuple[tuple[int, int, np.ndarray], ...] = ()) -> OffboardResult:
-    """Every stage on the flight in ``flight_dir`` (FlightFormatError naming the file when it does not validate).
+    """Every stage on the flight in ``flight_dir``. A submap that fails validation is left out and reported
+    (``skipped``); FlightFormatError naming the file when ``flight.json`` does not validate, or no submap does.
 
     injected: (query node, match node, T_match_query) loops added as if verification had passed them (the
     benchmark's false loop: what the consistency check and the pose graph make of a wrong edge)."""
@@ -84,9 +87,12 @@ def close_loops(flight_dir: str | Path, overrides: list[str] | tuple[str, ...] =
     t = time.perf_counter()
     flight = read_flight(flight_dir)
     cfg = flight_config(flight, overrides)
-    submaps = validate_flight(flight_dir, with_images=True)
+    skipped: list[tuple[str, str]] = []
+    submaps = validate_flight(flight_dir, with_images=True, skipped=skipped)
+    for folder, error in skipped:
+        progress(f"skipped {folder}: {error}")
     if not submaps:
-        raise FlightFormatError(flight_dir, "the flight holds no submap on disk")
+        raise FlightFormatError(flight_dir, "the flight holds no valid submap on disk")
     intrinsics = RigConfig(**flight["rig"]).calibration.intrinsics
     keyframes = FlightKeyframes(submaps, intrinsics, _segment_starts(flight))
     progress(f"flight {flight['flight_id']}: {len(submaps)} submaps, {len(keyframes)} keyframes, "
@@ -153,4 +159,4 @@ def close_loops(flight_dir: str | Path, overrides: list[str] | tuple[str, ...] =
             per_submap.setdefault(s, {})[node.keyframe_id] = T
     adjusted = [adjust_submap(m, per_submap.get(m.submap_id, {})) for m in submaps]
     _stage(seconds, "adjustment", t)
-    return OffboardResult(flight, cfg, keyframes, loops, graph, adjusted, seconds)
+    return OffboardResult(flight, cfg, keyframes, loops, graph, adjusted, seconds, skipped)

@@ -316,6 +316,48 @@ class PoseGraphConfig(_Section):
     max_iterations: int = Field(default=100, gt=0, description="Levenberg-Marquardt iterations")
 
 
+class RefineConfig(_Section):
+    """Offboard structure refinement of each submap (the paper's): spheres become ellipsoids, then every attribute is
+    optimised against the submap's keyframe images (poses frozen, a random keyframe per step) with
+    (1 - w) L1 + w (1 - SSIM) + scale_weight * mean(min(s1, s2, s3)) (the scale term after ``scale_warmup``)."""
+
+    enabled: bool = Field(default=True, description="false: lsg offboard run stops after the Gaussian adjustment")
+    iterations: int = Field(default=2000, gt=0, description="Adam steps per submap (the released code: 5000)")
+    render_scale: float = Field(default=1.0, gt=0, le=1, description="the keyframe images are fitted at this "
+                                "scale of their stored size")
+    ssim_weight: float = Field(default=0.2, ge=0, le=1)
+    scale_weight: float = Field(default=1.0, ge=0, description="weight of the smallest-axis regularisation "
+                                "(mean over the Gaussians, meters); 0: ellipsoids without it")
+    scale_warmup: int = Field(default=200, ge=0, description="iterations before the scale regularisation starts")
+    anisotropic: bool = Field(default=True, description="false: the Gaussians stay spheres (the ablation's first "
+                              "row)")
+    lr_means: float = Field(default=1e-4, gt=0)
+    lr_colors: float = Field(default=2.5e-3, gt=0)
+    lr_opacity: float = Field(default=0.05, gt=0)
+    lr_scales: float = Field(default=6e-3, gt=0, description="log-scales (the released code's)")
+    lr_quats: float = Field(default=1e-3, gt=0)
+    prune_every: int = Field(default=100, ge=0, description="cull Gaussians under prune_opacity every N steps (0: "
+                             "never)")
+    prune_opacity: float = Field(default=0.005, gt=0, lt=1)
+    holdout_stride: int = Field(default=5, ge=1, description="evaluation: every Nth input frame that is not a keyframe "
+                                "is a held-out view")
+    holdout_per_submap: int = Field(default=8, ge=1, description="evaluation: held-out views per submap at most")
+
+
+class OffboardConfig(_Section):
+    """Where the per-submap work of ``lsg offboard run`` runs: a local process pool, or a Ray cluster."""
+
+    executor: Literal["local", "ray"] = Field(default="local", description="local: a process pool on this computer "
+                                              "(1 worker: in the calling process); ray: tasks on a Ray cluster")
+    workers: int = Field(default=0, ge=0, description="local: processes (0: one per CPU core); ray: concurrent tasks "
+                         "(0: the cluster's CPUs)")
+    threads_per_task: int = Field(default=1, ge=1, description="numba / torch threads of each task (results are "
+                                  "identical across executors for the same seed and threads); tasks run one at a "
+                                  "time in the calling process take every core")
+    ray_address: Optional[str] = Field(default=None, description="a running cluster (host:port, or 'auto'); null: "
+                                       "start a local one")
+
+
 class ZenohConfig(_Section):
     """Zenoh session of the onboard process and its tools. Multicast scouting is off by default:
     peers are named by ``connect`` / ``listen`` endpoints (e.g. ``tcp/127.0.0.1:7447``). ``tls``
@@ -470,6 +512,8 @@ class Config(_Section):
     store: StoreConfig = StoreConfig()
     loop: LoopConfig = LoopConfig()
     pose_graph: PoseGraphConfig = PoseGraphConfig()
+    refine: RefineConfig = RefineConfig()
+    offboard: OffboardConfig = OffboardConfig()
     zenoh: ZenohConfig = ZenohConfig()
     mavlink: MavlinkConfig = MavlinkConfig()
     runtime: RuntimeConfig = RuntimeConfig()

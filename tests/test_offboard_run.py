@@ -13,7 +13,8 @@ from onboard.io.trajectory_files import read_tum, write_tum
 from onboard.splat.ply import load_ply
 from tools.cli import main
 
-OVERRIDES = ["loop.exclude_recent_s=5"]  # the loop comes back to its start after 14 s
+OVERRIDES = ["loop.exclude_recent_s=5",  # the loop comes back to its start after 14 s
+             "refine.iterations=10"]
 
 
 @pytest.fixture(scope="module")
@@ -39,7 +40,8 @@ def test_the_loop_is_closed_and_the_drift_taken_out(closed):
     assert {(r["query"], r["match"]) for r in accepted} >= {("144", "0")}
     assert all(r["reason"] for r in rows if r["accepted"] == "False")  # every refusal says why
     assert (out / "with_gt" / "trajectory.png").stat().st_size > 10_000
-    assert "ATE RMSE before / after" in (out / "with_gt" / "report.md").read_text()
+    report = (out / "with_gt" / "report.md").read_text()
+    assert "ATE RMSE before / after" in report and "## Structure refinement" in report
 
 
 def test_outputs_hold_every_keyframe_and_submap_in_the_optimised_frame(closed, loop_flight):
@@ -69,7 +71,7 @@ def test_a_false_loop_is_refused_by_the_consistency_check(loop_flight):
     assert evaluate_loops(result, info["ground_truth"])["false_loops"] == 0
 
 
-def test_a_flight_folder_that_fails_validation_is_refused_naming_the_file(loop_flight, tmp_path, capsys):
+def test_a_submap_that_fails_validation_is_skipped_and_reported_naming_the_file(loop_flight, tmp_path, capsys):
     flight_dir, _ = loop_flight
     broken = tmp_path / "flight"
     shutil.copytree(flight_dir, broken)
@@ -77,6 +79,21 @@ def test_a_flight_folder_that_fails_validation_is_refused_naming_the_file(loop_f
     data = bytearray(npz.read_bytes())
     data[len(data) // 2] ^= 0xFF
     npz.write_bytes(bytes(data))
+    assert main(["offboard", "run", str(broken), "--out", str(tmp_path / "out"), *OVERRIDES]) == 0
+    assert "skipped submap_0003" in capsys.readouterr().out
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert [s["folder"] for s in summary["skipped_submaps"]] == ["submap_0003"]
+    assert "submap_0003/keyframes.npz" in summary["skipped_submaps"][0]["reason"]
+    assert "sha256" in summary["skipped_submaps"][0]["reason"]
+    assert "Skipped (failed validation): submap_0003" in (tmp_path / "out" / "report.md").read_text()
+    refined = sorted(p.name for p in (tmp_path / "out" / "refined").glob("*.ply"))
+    assert len(refined) == 8 and "submap_0003.ply" not in refined and (tmp_path / "out" / "map.ply").is_file()
+
+
+def test_a_flight_whose_flight_json_fails_validation_is_refused_naming_the_file(loop_flight, tmp_path, capsys):
+    flight_dir, _ = loop_flight
+    broken = tmp_path / "flight"
+    shutil.copytree(flight_dir, broken)
+    (broken / "flight.json").write_text("{ not json")
     assert main(["offboard", "run", str(broken), "--out", str(tmp_path / "out")]) == 2
-    err = capsys.readouterr().err
-    assert "submap_0003/keyframes.npz" in err and "sha256" in err
+    assert "flight.json" in capsys.readouterr().err

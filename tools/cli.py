@@ -223,25 +223,51 @@ def _cmd_offboard_check(a) -> int:
 
 
 def _cmd_offboard_run(a) -> int:
-    """Loop closure, pose graph and Gaussian adjustment of a flight folder; outputs into --out."""
-    from offboard.loop_evaluation import evaluate_loops, ground_truth_in_estimate_frame
-    from offboard.outputs import write_outputs
-    from offboard.run import close_loops
+    """Loop closure, pose graph, Gaussian adjustment and structure refinement of a flight folder; outputs into --out."""
+    from offboard.pipeline import run_offboard
     from onboard.io.trajectory_files import load_trajectory
 
+    if (a.input_log is None) != (a.flight_log is None):
+        raise SystemExit("lsg offboard run: --input-log and --flight-log go together (held-out frames and their poses)")
     t0 = time.perf_counter()
-    result = close_loops(a.flight_dir, a.overrides, progress=lambda m: print(f"offboard: {m}", flush=True))
-    evaluation = gt_xyz = None
-    if a.ground_truth:  # evaluation only, after every stage has run
-        gt = load_trajectory(a.ground_truth)
-        evaluation, gt_xyz = evaluate_loops(result, gt), ground_truth_in_estimate_frame(result, gt)
-    summary = write_outputs(result, a.out, evaluation, gt_xyz)
+    gt = load_trajectory(a.ground_truth) if a.ground_truth else None  # evaluation only, after every stage
+    summary = run_offboard(a.flight_dir, a.out, a.overrides, progress=lambda m: print(f"offboard: {m}", flush=True),
+                           ground_truth=gt, input_log=a.input_log, flight_log=a.flight_log)
     print(f"offboard: {summary['loops_accepted']} loops, {summary['keyframes']} keyframes optimised in "
-          f"{time.perf_counter() - t0:.0f} s -> {a.out} (report.md, trajectory.tum, submaps/)")
-    if evaluation is not None:
+          f"{time.perf_counter() - t0:.0f} s -> {a.out} (report.md, trajectory.tum, map.ply, submaps/, refined/)")
+    if gt is not None:
         g = summary["ground_truth"]
         print(f"offboard: against the ground truth: ATE {g['ate_before_m']:.3f} m -> {g['ate_after_m']:.3f} m, "
               f"{g['false_loops']} false loops, {g['revisits_with_loop']}/{g['revisits']} revisits with a loop")
+    ev = (summary.get("refinement") or {}).get("evaluation")
+    if ev and ev["before"]["psnr"] is not None:
+        print(f"offboard: held-out PSNR {ev['before']['psnr']:.2f} -> {ev['after']['psnr']:.2f} dB, SSIM "
+              f"{ev['before']['ssim']:.3f} -> {ev['after']['ssim']:.3f} ({ev['held_out_views']} views); merged map "
+              f"{ev['merged']['psnr']:.2f} dB")
+    return 0
+
+
+def _cmd_view(a) -> int:
+    """Serve a Gaussian map (and the trajectory) in the browser until Ctrl-C."""
+    from offboard.viewer import map_and_trajectory, serve_map
+    from onboard.io.trajectory_files import load_trajectory
+    from onboard.splat.ply import load_ply
+
+    ply, trajectory = map_and_trajectory(a.map)
+    trajectory = a.trajectory or trajectory
+    if not ply.is_file():
+        raise SystemExit(f"lsg view: {ply} does not exist (an lsg offboard run folder holds map.ply when refinement "
+                         f"ran; its submaps/*.ply open too)")
+    gaussians = load_ply(ply)
+    poses = load_trajectory(trajectory)[1] if trajectory else None
+    server = serve_map(gaussians, poses, a.host, a.port, a.max_gaussians)
+    print(f"view: {len(gaussians)} Gaussians from {ply}" + (f", trajectory {trajectory}" if trajectory else "") +
+          f"; open http://localhost:{a.port} (Ctrl-C stops)", flush=True)
+    try:
+        while True:
+            time.sleep(3600)
+    except KeyboardInterrupt:
+        server.stop()
     return 0
 
 
@@ -370,14 +396,25 @@ def build_parser() -> argparse.ArgumentParser:
     gc = gsub.add_parser("check", help="validate a flight folder (every checksum, count and shape) and list it")
     gc.add_argument("flight_dir")
     gc.set_defaults(func=_cmd_offboard_check)
-    gx = gsub.add_parser("run", help="loop closure (place recognition, verification, registration), GTSAM pose graph "
-                                     "and Gaussian adjustment of a flight folder")
+    gx = gsub.add_parser("run", help="loop closure (place recognition, verification, registration), GTSAM pose graph, "
+                                     "Gaussian adjustment and structure refinement of a flight folder; the merged map")
     gx.add_argument("flight_dir")
-    gx.add_argument("--out", required=True, help="output folder (trajectory, corrected submaps, loops.csv, report)")
+    gx.add_argument("--out", required=True, help="output folder (trajectory, map.ply, corrected and refined submaps, "
+                                                 "loops.csv, report)")
     gx.add_argument("--ground-truth", help="a trajectory (TUM, KITTI, EuRoC or an .mcap log) to evaluate against, "
                                            "after every stage has run")
+    gx.add_argument("--input-log", help="evaluation: the flight's input .mcap log (held-out frames for PSNR / SSIM)")
+    gx.add_argument("--flight-log", help="evaluation: the onboard flight log (.mcap) of that flight (their poses)")
     gx.add_argument("overrides", nargs="*", metavar="key.sub=value", help="on the flight's own config")
     gx.set_defaults(func=_cmd_offboard_run)
+
+    v = sub.add_parser("view", help="show a Gaussian map (3DGS PLY, or an lsg offboard run folder) in the browser")
+    v.add_argument("map", help="a .ply, or an lsg offboard run output folder (map.ply + trajectory.tum)")
+    v.add_argument("--trajectory", help="a trajectory to draw (TUM, KITTI, EuRoC)")
+    v.add_argument("--host", default="0.0.0.0")
+    v.add_argument("--port", type=int, default=8080)
+    v.add_argument("--max-gaussians", type=int, default=2_000_000, help="show the most opaque N (browser memory)")
+    v.set_defaults(func=_cmd_view)
 
     ap = sub.add_parser("autopilot", help="the link to the autopilot")
     apsub = ap.add_subparsers(dest="autopilot_command", required=True)

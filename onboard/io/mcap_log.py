@@ -333,17 +333,18 @@ def _pose_of(p) -> Optional[np.ndarray]:
     return make_pose(quat_to_rot(q), t)
 
 
-def read_ground_truth(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """Ground-truth poses of a log without decoding images: (stamps_ns (N,), T_world_cam (N, 4, 4))."""
+def read_poses(path: str | Path, topic: str = GT_POSE) -> tuple[np.ndarray, np.ndarray]:
+    """The PoseInFrame messages of ``topic`` in an MCAP file (a log's ground truth by default; a flight log's
+    ``/slam/pose``), without decoding images: (stamps_ns (N,), T_world_cam (N, 4, 4)) in log-time order."""
     path = Path(path)
     _check_complete(path)
     stamps, poses = [], []
     try:
         with open(path, "rb") as f:
-            for _, _, message in make_reader(f).iter_messages(topics=[GT_POSE], log_time_order=True):
+            for _, _, message in make_reader(f).iter_messages(topics=[topic], log_time_order=True):
                 T = _pose_of(PoseInFrame.FromString(message.data).pose)
                 if T is None or message.log_time > MAX_STAMP_NS:
-                    raise DatasetError(path, f"{GT_POSE} at {message.log_time}: not finite, a zero quaternion or "
+                    raise DatasetError(path, f"{topic} at {message.log_time}: not finite, a zero quaternion or "
                                              f"a time out of range")
                 stamps.append(message.log_time)
                 poses.append(T)
@@ -352,5 +353,11 @@ def read_ground_truth(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
             raise
         raise DatasetError(path, f"unreadable MCAP: {type(e).__name__}: {str(e)[:120]}") from None
     if not stamps:
-        raise DatasetError(path, f"no {GT_POSE} messages: the log has no ground truth")
+        what = ": the log has no ground truth" if topic == GT_POSE else ""
+        raise DatasetError(path, f"no {topic} messages{what}")
     return np.array(stamps, dtype=np.int64), np.array(poses)
+
+
+def read_ground_truth(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """Ground-truth poses of a log without decoding images: (stamps_ns (N,), T_world_cam (N, 4, 4))."""
+    return read_poses(path, GT_POSE)

@@ -305,21 +305,32 @@ def write_flight(flight_dir: str | Path, flight: dict) -> None:
     replace_file(Path(flight_dir) / FLIGHT_FILE, json.dumps(flight, indent=1).encode())
 
 
-def validate_flight(flight_dir: str | Path, with_images: bool = False) -> list[Submap]:
+def validate_flight(flight_dir: str | Path, with_images: bool = False,
+                    skipped: Optional[list[tuple[str, str]]] = None) -> list[Submap]:
     """Every submap on disk of the flight in ``flight_dir``, each validated (manifest checksum against
-    ``flight.json`` too); FlightFormatError naming the file at the first problem."""
+    ``flight.json`` too); FlightFormatError naming the file at the first problem. ``skipped`` given: a submap that
+    fails is left out and (its folder, the error) appended there instead (``flight.json`` itself must be valid)."""
     flight_dir = Path(flight_dir)
     flight = check_flight(read_json(flight_dir / FLIGHT_FILE), flight_dir / FLIGHT_FILE)
     out = []
     for entry in flight["submaps"]:
         if not entry.get("on_disk", True):
             continue
-        manifest = flight_dir / entry["folder"] / "manifest.json"
         try:
-            data = manifest.read_bytes()
-        except OSError:
-            raise FlightFormatError(manifest, "missing (the submap is listed in flight.json)") from None
-        if sha256(data) != entry["manifest_sha256"]:
-            raise FlightFormatError(manifest, "sha256 does not match flight.json")
-        out.append(read_submap(flight_dir / entry["folder"], with_images=with_images))
+            out.append(_validated_submap(flight_dir, entry, with_images))
+        except FlightFormatError as e:
+            if skipped is None:
+                raise
+            skipped.append((entry["folder"], str(e)))
     return out
+
+
+def _validated_submap(flight_dir: Path, entry: dict, with_images: bool) -> Submap:
+    manifest = flight_dir / entry["folder"] / "manifest.json"
+    try:
+        data = manifest.read_bytes()
+    except OSError:
+        raise FlightFormatError(manifest, "missing (the submap is listed in flight.json)") from None
+    if sha256(data) != entry["manifest_sha256"]:
+        raise FlightFormatError(manifest, "sha256 does not match flight.json")
+    return read_submap(flight_dir / entry["folder"], with_images=with_images)

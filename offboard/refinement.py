@@ -1,0 +1,138 @@
+"""Structure refinement of one submap (the paper's): after the Gaussian adjustment every isotropic Gaussian becomes an
+ellipsoid (its radius -> three equal scales, identity rotation: the same image), then all attributes are optimised
+against the submap's keyframe images, poses frozen, one random keyframe per step:
+
+    L = (1 - w) L1 + w (1 - SSIM) + lambda_s * mean_i min(s_i1, s_i2, s_i3)
+
+(the scale term after ``refine.scale_warmup`` steps; scales in meters). Culling as the original 3DGS: Gaussians under
+``refine.prune_opacity`` are removed every ``refine.prune_every`` steps. The original 3DGS's densification (clone /
+split by screen-space gradient) is not done: the maps come seeded densely from stereo depth (one Gaussian per two
+render pixels of every mapping keyframe).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Callable, Optional
+
+import cv2
+import numpy as np
+import torch
+
+from onboard.config import RefineConfig
+from onboard.geometry.camera import PinholeIntrinsics
+from onboard.mapping.losses import ssim
+from onboard.mapping.ops import drop_non_finite, sanitize_gradients
+from onboard.splat.gaussians import GaussianMap
+from onboard.splat.render import render
+from onboard.submap.format import Submap, decode_image
+
+
+@dataclass
+class TrainingView:
+    """A keyframe image as refinement fits it: keyframe_id; camera (render-scale intrinsics); image (h, w, 3) float32
+    in [0, 1]; T_world_cam (4, 4), the optimised pose (OpenCV axes)."""
+
+    keyframe_id: int
+    camera: PinholeIntrinsics
+    image: torch.Tensor
+    T_world_cam: np.ndarray
+
+
+@dataclass
+class RefineStats:
+    """What refinement did to one submap: Gaussians before / after (culled), steps, the mean loss of the first and
+    the last 50 steps, seconds of optimisation, keyframe images fitted."""
+
+    gaussians_before: int
+    gaussians_after: int
+    iterations: int
+    loss_first: float
+    loss_last: float
+    seconds: float
+    views: int
+
+    def as_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+def resize_rgb(image: np.ndarray, camera: PinholeIntrinsics) -> torch.Tensor:
+    """A uint8 RGB or gray image resized (INTER_AREA) to ``camera``'s size: (h, w, 3) float32 in [0, 1]."""
+    if image.ndim == 2:
+        image = np.repeat(image[:, :, None], 3, axis=2)
+    image = cv2.resize(image, (camera.width, camera.height), interpolation=cv2.INTER_AREA)
+    return torch.from_numpy(image.astype(np.float32) / 255.0)
+
+
+def training_views(submap: Submap, intrinsics: PinholeIntrinsics, scale: float) -> list[TrainingView]:
+    """The submap's keyframes that kept an image, at ``scale`` of ``intrinsics``, at the poses of its database."""
+    camera = intrinsics.scaled(scale)
+    db = submap.keyframes
+    views = []
+    for row, k in enumerate(db.ids.tolist()):
+        data = submap.images.get(int(k))
+        image = decode_image(data) if data else None
+        if image is not None:
+            views.append(TrainingView(int(k), camera, resize_rgb(image, camera), db.T_world_cam[row].copy()))
+    return views
+
+
+def to_ellipsoids(gaussians: GaussianMap) -> GaussianMap:
+    """A new anisotropic map: each sphere's radius as three equal scales, identity rotations (renders the same)."""
+    if not gaussians.isotropic:
+        return gaussians.select(torch.ones(len(gaussians), dtype=torch.bool))
+    n = len(gaussians)
+    quats = torch.zeros(n, 4, dtype=gaussians.means.dtype)
+    quats[:, 0] = 1.0
+    params = [gaussians.means.detach().clone(), gaussians.log_scales.detach().expand(n, 3).clone(), quats,
+              gaussians.colors.detach().clone(), gaussians.logit_opacities.detach().clone()]
+    return GaussianMap(*[p.contiguous().requires_grad_(True) for p in params], gaussians.keyframe_ids.clone())
+
+
+def refinement_loss(color: torch.Tensor, image: torch.Tensor, gaussians: GaussianMap, cfg: RefineConfig,
+                    step: int) -> torch.Tensor:
+    """The module docstring's loss of one rendered ``color`` (h, w, 3) against ``image`` at step ``step``."""
+    loss = (1 - cfg.ssim_weight) * (color - image).abs().mean() + cfg.ssim_weight * (1 - ssim(color, image))
+    if cfg.scale_weight > 0 and step >= cfg.scale_warmup and not gaussians.isotropic and len(gaussians):
+        loss = loss + cfg.scale_weight * gaussians.log_scales.exp().min(dim=1).values.mean()
+    return loss
+
+
+def refine_gaussians(gaussians: GaussianMap, views: list[TrainingView], cfg: RefineConfig, seed: int = 0,
+                     backend: str = "auto", progress: Optional[Callable[[int, float], None]] = None
+                     ) -> tuple[GaussianMap, RefineStats]:
+    """Refine a copy of ``gaussians`` (isotropic or not) against ``views``; ``cfg.anisotropic`` False keeps spheres.
+    Deterministic for a seed and a thread count. progress(step, mean loss of the last 100 steps) every 100 steps."""
+    if not views:
+        raise ValueError("refinement needs at least one keyframe image")
+    g = to_ellipsoids(gaussians) if cfg.anisotropic else gaussians.select(torch.ones(len(gaussians), dtype=torch.bool))
+    before = len(g)
+    lr = {"means": cfg.lr_means, "log_scales": cfg.lr_scales, "colors": cfg.lr_colors,
+          "logit_opacities": cfg.lr_opacity, "quats": 0.0 if g.isotropic else cfg.lr_quats}
+    optimizer = g.optimizer(lr)
+    rng = np.random.default_rng(seed)
+    losses: list[float] = []
+    t0 = time.perf_counter()
+    for step in range(cfg.iterations):
+        view = views[int(rng.integers(len(views)))]
+        out = render(g, view.camera, view.T_world_cam, backend=backend)
+        loss = refinement_loss(out.color, view.image, g, cfg, step)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        sanitize_gradients(g)
+        optimizer.step()
+        losses.append(float(loss.detach()))
+        with torch.no_grad():
+            g.colors.clamp_(0.0, 1.0)
+        if cfg.prune_every and (step + 1) % cfg.prune_every == 0 and step + 1 < cfg.iterations:
+            faint = g.opacities.detach() < cfg.prune_opacity
+            if faint.any():
+                g.remove(faint, optimizer)
+        if len(g):
+            drop_non_finite(g, torch.zeros(len(g)), optimizer)
+        if progress is not None and (step + 1) % 100 == 0:
+            progress(step + 1, float(np.mean(losses[-100:])))
+    stats = RefineStats(before, len(g), cfg.iterations, float(np.mean(losses[:50])), float(np.mean(losses[-50:])),
+                        time.perf_counter() - t0, len(views))
+    return g.select(torch.ones(len(g), dtype=torch.bool)), stats
