@@ -8,10 +8,13 @@ the output folder (``submaps/submap_NNNN.ply``); the spec carries the optimised 
 executor gives the same maps for the same ``offboard.threads_per_task``.
 
 The merged map (``map.ply``): every refined submap's Gaussians (a submap that was not refined: its adjusted spheres as
-ellipsoids), in the optimised world frame. Neighbouring submaps overlap at their shared boundary keyframe: the next
-submap was seeded again from that keyframe's view, and both were refined against its image, so both copies are kept
-(dropping either leaves holes: the earlier submap holds that view only where its own keyframes left it uncovered);
-the benchmark measures the merged map on the held-out frames beside each submap's own render.
+ellipsoids), in the optimised world frame. Submaps overlap: neighbours at their shared boundary keyframe (the next
+submap is seeded again from that keyframe's view; both are refined against its image) and wherever the flight came
+back. The merged map keeps every copy: dropping the later submap's boundary Gaussians would leave holes (on the urban
+benchmark flight the earlier submap holds a tenth as many of that keyframe's Gaussians: it seeded only what its own
+keyframes left uncovered), and keeping each place only from the submap whose
+nearest keyframe sees it gained nothing measurable (the indoor benchmark flight: -0.1 dB). What the overlap costs is
+measured: the merged map's held-out PSNR beside each submap's own render (``tools.bench.refine``).
 """
 
 from __future__ import annotations

@@ -5,9 +5,9 @@ against the submap's keyframe images, poses frozen, one random keyframe per step
     L = (1 - w) L1 + w (1 - SSIM) + lambda_s * mean_i min(s_i1, s_i2, s_i3)
 
 (the scale term after ``refine.scale_warmup`` steps; scales in meters). Culling as the original 3DGS: Gaussians under
-``refine.prune_opacity`` are removed every ``refine.prune_every`` steps. The original 3DGS's densification (clone /
-split by screen-space gradient) is not done: the maps come seeded densely from stereo depth (one Gaussian per two
-render pixels of every mapping keyframe).
+``refine.prune_opacity`` are removed every ``refine.prune_every`` steps; densification (``refine.densify``) clones and
+splits as the original 3DGS (:mod:`offboard.densification`), up to ``refine.densify_max_factor`` times the Gaussians
+the submap came with.
 """
 
 from __future__ import annotations
@@ -28,6 +28,8 @@ from onboard.splat.gaussians import GaussianMap
 from onboard.splat.render import render
 from onboard.submap.format import Submap, decode_image
 
+from .densification import GradientStats, densify, scene_extent
+
 
 @dataclass
 class TrainingView:
@@ -42,11 +44,12 @@ class TrainingView:
 
 @dataclass
 class RefineStats:
-    """What refinement did to one submap: Gaussians before / after (culled), steps, the mean loss of the first and
-    the last 50 steps, seconds of optimisation, keyframe images fitted."""
+    """What refinement did to one submap: Gaussians before / after, added by densification, steps, the mean loss of
+    the first and the last 50 steps, seconds of optimisation, keyframe images fitted."""
 
     gaussians_before: int
     gaussians_after: int
+    densified: int
     iterations: int
     loss_first: float
     loss_last: float
@@ -112,6 +115,12 @@ def refine_gaussians(gaussians: GaussianMap, views: list[TrainingView], cfg: Ref
           "logit_opacities": cfg.lr_opacity, "quats": 0.0 if g.isotropic else cfg.lr_quats}
     optimizer = g.optimizer(lr)
     rng = np.random.default_rng(seed)
+    generator = torch.Generator().manual_seed(seed)
+    extent = scene_extent(np.stack([v.T_world_cam[:3, 3] for v in views]))
+    stats = GradientStats(len(g))
+    densify_until = int(cfg.densify_until * cfg.iterations)
+    cap = int(cfg.densify_max_factor * before)
+    added = 0
     losses: list[float] = []
     t0 = time.perf_counter()
     for step in range(cfg.iterations):
@@ -121,10 +130,18 @@ def refine_gaussians(gaussians: GaussianMap, views: list[TrainingView], cfg: Ref
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         sanitize_gradients(g)
+        if cfg.densify and step < densify_until:
+            if len(stats.sum) != len(g):  # Gaussians were culled since the statistic started
+                stats = GradientStats(len(g))
+            stats.add(out, view.camera.width, view.camera.height)
         optimizer.step()
         losses.append(float(loss.detach()))
         with torch.no_grad():
             g.colors.clamp_(0.0, 1.0)
+        if cfg.densify and cfg.densify_from <= step + 1 < densify_until and (step + 1) % cfg.densify_every == 0:
+            cloned, split = densify(g, optimizer, stats, cfg.densify_grad, extent, cfg.percent_dense, cap, generator)
+            added += cloned + split
+            stats = GradientStats(len(g))
         if cfg.prune_every and (step + 1) % cfg.prune_every == 0 and step + 1 < cfg.iterations:
             faint = g.opacities.detach() < cfg.prune_opacity
             if faint.any():
@@ -133,6 +150,6 @@ def refine_gaussians(gaussians: GaussianMap, views: list[TrainingView], cfg: Ref
             drop_non_finite(g, torch.zeros(len(g)), optimizer)
         if progress is not None and (step + 1) % 100 == 0:
             progress(step + 1, float(np.mean(losses[-100:])))
-    stats = RefineStats(before, len(g), cfg.iterations, float(np.mean(losses[:50])), float(np.mean(losses[-50:])),
+    result = RefineStats(before, len(g), added, cfg.iterations, float(np.mean(losses[:50])), float(np.mean(losses[-50:])),
                         time.perf_counter() - t0, len(views))
-    return g.select(torch.ones(len(g), dtype=torch.bool)), stats
+    return g.select(torch.ones(len(g), dtype=torch.bool)), result

@@ -15,6 +15,7 @@ import torch
 
 from onboard.geometry.se3 import rot_to_quat
 from onboard.splat.gaussians import GaussianMap
+from onboard.splat.projection import quat_to_rotmat
 from onboard.splat.ply import load_ply
 
 MAX_FRUSTUMS = 100
@@ -40,12 +41,8 @@ def splat_arrays(gaussians: GaussianMap, max_gaussians: int) -> dict[str, np.nda
         opacities = gaussians.opacities.numpy()
         if len(keep) > max_gaussians:
             keep = np.sort(np.argsort(-opacities, kind="stable")[:max_gaussians])
-        q = gaussians.rotations.numpy()[keep].astype(np.float64)
+        R = quat_to_rotmat(gaussians.rotations[torch.from_numpy(keep)].double()).numpy()
         s = gaussians.scales.numpy()[keep].astype(np.float64)
-        w, x, y, z = q.T
-        R = np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-                      2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-                      2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis=1).reshape(-1, 3, 3)
         cov = (R * (s ** 2)[:, None, :]) @ R.transpose(0, 2, 1)
         return {"centers": gaussians.means.numpy()[keep].astype(np.float32), "covariances": cov.astype(np.float32),
                 "rgbs": gaussians.colors.numpy()[keep].clip(0, 1).astype(np.float32),

@@ -338,6 +338,16 @@ class RefineConfig(_Section):
     lr_quats: float = Field(default=1e-3, gt=0)
     prune_every: int = Field(default=100, ge=0, description="cull Gaussians under prune_opacity every N steps (0: "
                              "never)")
+    densify: bool = Field(default=False, description="the original 3DGS's clone / split of Gaussians with a large "
+                          "view-space gradient (offboard/densification.py)")
+    densify_from: int = Field(default=200, ge=0, description="densify every densify_every steps from this step")
+    densify_until: float = Field(default=0.6, gt=0, le=1, description="... until this share of the iterations")
+    densify_every: int = Field(default=100, gt=0)
+    densify_grad: float = Field(default=0.0002, gt=0, description="mean view-space gradient (NDC) that densifies")
+    percent_dense: float = Field(default=0.01, gt=0, description="a Gaussian larger than this share of the scene "
+                                 "extent is split, a smaller one cloned")
+    densify_max_factor: float = Field(default=3.0, ge=1, description="at most this many times the Gaussians the "
+                                      "submap started with (time per step grows with them)")
     prune_opacity: float = Field(default=0.005, gt=0, lt=1)
     holdout_stride: int = Field(default=5, ge=1, description="evaluation: every Nth input frame that is not a keyframe "
                                 "is a held-out view")

@@ -33,9 +33,21 @@ def test_main_job_runs_end_to_end_and_reports(tmp_path, capsys):
     flight = summary["flight"]
     assert flight["complete"] and len(flight["submaps"]) >= 1 and flight["submaps"][0]["gaussians"] > 0
     assert "| flight folder |" in printed and "all valid" in printed
-    # a second run reuses the rendered flight
-    assert main(["main", "--config", str(REPO / "configs" / "sim_indoor.yaml"), "--out", str(out), *SMALL]) == 0
+    # a second run reuses the rendered flight, also with the estimator's settings changed
+    assert main(["main", "--config", str(REPO / "configs" / "sim_indoor.yaml"), "--out", str(out), *SMALL,
+                 "gs.live_backlog=3"]) == 0
     assert "reused" in capsys.readouterr().out
+
+
+def test_the_rendered_flight_depends_on_the_rig_and_the_simulation_only():
+    from onboard.config import load_config
+    from tools.main_job import _config_digest
+
+    config = REPO / "configs" / "sim_indoor.yaml"
+    base = _config_digest(load_config(config))
+    assert _config_digest(load_config(config, ["mapping.iterations=7", "refine.iterations=5"])) == base
+    assert _config_digest(load_config(config, ["sim.seed=5"])) != base
+    assert _config_digest(load_config(config, ["rig.fx=400.0"])) != base
 
 
 def test_an_onboard_process_that_dies_at_start_is_reported_at_once(tmp_path):

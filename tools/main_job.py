@@ -41,7 +41,8 @@ MAVLINK_PORT = 14550
 
 
 def _config_digest(cfg: Config) -> str:
-    return hashlib.sha256(cfg.model_dump_json(exclude={"source"}).encode()).hexdigest()[:16]
+    """What a rendered flight depends on: the rig and the simulation (not the estimator's settings)."""
+    return hashlib.sha256(cfg.model_dump_json(include={"rig", "sim"}).encode()).hexdigest()[:16]
 
 
 def render_or_reuse(cfg: Config, log: Path, progress: Callable) -> str:

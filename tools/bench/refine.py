@@ -32,8 +32,8 @@ from tools.bench.loops import fly
 
 REPO = Path(__file__).resolve().parents[2]
 OUT = REPO / "runs" / "bench_refine"
-ABLATION = {"spheres": ["refine.anisotropic=false", "refine.scale_weight=0"],
-            "ellipsoids": ["refine.scale_weight=0"], "ellipsoids + scale regularisation": []}
+ABLATION = {"spheres": ["refine.anisotropic=false", "refine.scale_weight=0"], "ellipsoids": ["refine.scale_weight=0"]}
+DEFAULT_ROW = "ellipsoids + scale regularisation"  # the default refinement: run 1 (seed 0)
 
 
 def spread(submaps: list, n: int) -> list:
@@ -76,7 +76,7 @@ def main() -> None:
     ap.add_argument("--ray", action="store_true", help="also time the tasks on Ray with 1 and 2 workers")
     ap.add_argument("--ray-iterations", type=int, default=500)
     ap.add_argument("overrides", nargs="*", metavar="key.sub=value", help="on the offboard config")
-    a = ap.parse_args()
+    a = ap.parse_intermixed_args()
     names = ("urban", "indoor") if a.flight == "both" else (a.flight,)
     rows, ablation_rows, time_rows, ray_rows = [], [], [], []
     for name in names:
@@ -99,9 +99,12 @@ def main() -> None:
                              f"{np.mean(per_1000):.1f} s (min {min(per_1000):.1f}, max {max(per_1000):.1f}) | "
                              f"{wall:.0f} s |")
             (out / f"run{run + 1}.json").write_text(json.dumps({"results": results, "evaluation": ev}, indent=1))
+            if run == 0:
+                default = f"| {name} | {DEFAULT_ROW} | {_fmt(ev['before'])} | {_fmt(ev['after'])} |"
         for label, extra in ABLATION.items():
-            _, ev, _ = refine_and_score(name, flight_dir, result, chosen, [*a.overrides, *extra], out, log)
+            _, ev, _ = refine_and_score(name, flight_dir, result, chosen, [*a.overrides, *extra, "gs.seed=0"], out, log)
             ablation_rows.append(f"| {name} | {label} | {_fmt(ev['before'])} | {_fmt(ev['after'])} |")
+        ablation_rows.append(default)
         if a.ray:
             walls, tasks = {}, []
             for workers in (1, 2):
@@ -121,7 +124,8 @@ def main() -> None:
     print("\n".join(rows))
     print("\nablation (seed 0):\n\n| flight | refinement | before | after |\n|---|---|---|---|")
     print("\n".join(ablation_rows))
-    print("\ntime per submap per 1000 iterations (in-process, every core):\n\n| flight | run | Gaussians per submap | "
+    print("\ntime per submap per 1000 iterations (the offboard defaults: a local pool, one thread per task):\n\n"
+          "| flight | run | Gaussians per submap | "
           "per 1000 iterations | wall |\n|---|---|---|---|---|")
     print("\n".join(time_rows))
     if ray_rows:

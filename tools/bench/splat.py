@@ -80,14 +80,14 @@ def main(argv: list[str] | None = None) -> None:
     a = p.parse_args(argv)
     torch.set_num_threads(2)
     cpu_kernel.set_threads(2)
-    cold = subprocess.run([sys.executable, "-c", COLD_START], capture_output=True, text=True, check=True,
-                          env={**os.environ, "NUMBA_CACHE_DIR": tempfile.mkdtemp(prefix="lsg-numba-")})
-    t0 = time.perf_counter()
-    gm, cam = scene(200, 64, 48)
-    step(gm, cam, "cpu")
-    warm_s = time.perf_counter() - t0
-    print(f"first call: {float(cold.stdout):.1f} s with an empty numba cache (compile), {warm_s:.1f} s from the "
-          f"cache\n")
+    # both in new processes on one fresh cache folder: the first compiles and fills it, the second loads from it.
+    # (Timing this process instead, on the cache beside the sources, compiles again whenever a kernel source's
+    # mtime or size has changed since that cache was written: numba keys its cache index on them.)
+    env = {**os.environ, "NUMBA_CACHE_DIR": tempfile.mkdtemp(prefix="lsg-numba-")}
+    cold_s, warm_s = (float(subprocess.run([sys.executable, "-c", COLD_START], capture_output=True, text=True,
+                                           check=True, env=env).stdout) for _ in range(2))
+    print(f"first call in a new process: {cold_s:.1f} s with an empty numba cache (compile), {warm_s:.1f} s with the "
+          f"cache it left\n")
     print("| case | target | cpu kernel, 2 threads: median (best) of 7 | 1 thread | pure torch | torch / kernel "
           "| pairs | workspace | tracking step (pose only) |")
     print("|---|---|---|---|---|---|---|---|---|")
