@@ -133,6 +133,7 @@ class FoxgloveClient:
         self._thread.start()
 
     def _run(self, port: int) -> None:
+        from websockets.exceptions import ConnectionClosed
         from websockets.sync.client import connect
 
         with connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"], open_timeout=10) as ws:
@@ -141,6 +142,8 @@ class FoxgloveClient:
                     m = ws.recv(timeout=0.5)
                 except TimeoutError:
                     continue
+                except ConnectionClosed:  # the onboard process stopped (the end of the run)
+                    return
                 if isinstance(m, str):
                     d = json.loads(m)
                     if d.get("op") == "advertise":
