@@ -5,12 +5,14 @@ A held-out frame at stamp t after keyframe k (the last keyframe at or before t, 
 ``T_opt(k) @ inv(T_log(k)) @ T_log(t)``: the optimised pose of k and the onboard stream's motion from k to t (both
 ``T_log`` from the flight log's ``/slam/pose``, one stream, so that a late map correction sent between them is the
 only error). PSNR / SSIM are masked by the render's silhouette (> 0.5); the coverage (that mask's share of the image)
-is reported beside them, since a map that covers less can score higher.
+is reported beside them, since a map that covers less can score higher; two maps can also be scored on the same
+pixels (one render's mask for both).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Optional
 
 import numpy as np
 import torch
@@ -42,9 +44,12 @@ class HeldOutView:
 
 @dataclass
 class ViewScore:
+    """PSNR / SSIM over ``mask`` (h, w) bool, the pixels scored; coverage: the mask's share of the image."""
+
     psnr: float
     ssim: float
     coverage: float
+    mask: np.ndarray
 
 
 def held_out_poses(keyframe_spans: dict[int, tuple[np.ndarray, np.ndarray]], log_stamps: np.ndarray,
@@ -88,17 +93,20 @@ def held_out_views(keyframe_spans: dict[int, tuple[np.ndarray, np.ndarray]], inp
     return views
 
 
-def score_view(gaussians: GaussianMap, view: HeldOutView) -> tuple[ViewScore, np.ndarray]:
-    """PSNR / SSIM of ``gaussians`` rendered at ``view`` against its image (masked by silhouette) and the render
-    (h, w, 3) uint8. A render that covers nothing scores NaN."""
+def score_view(gaussians: GaussianMap, view: HeldOutView, mask: Optional[np.ndarray] = None
+               ) -> tuple[ViewScore, np.ndarray]:
+    """PSNR / SSIM of ``gaussians`` rendered at ``view`` against its image over ``mask`` (h, w) bool (default: the
+    render's silhouette > 0.5; another render's mask compares two maps on the same pixels) and the render (h, w, 3)
+    uint8. Nothing to score: NaN."""
     with torch.no_grad():
         out = render(gaussians, view.camera, view.T_world_cam)
     color = out.color.clamp(0, 1).numpy()
-    mask = out.silhouette.numpy() > SILHOUETTE_MASK
+    if mask is None:
+        mask = out.silhouette.numpy() > SILHOUETTE_MASK
     image = view.image.numpy()
     if not mask.any():
-        return ViewScore(float("nan"), float("nan"), 0.0), (color * 255).astype(np.uint8)
-    return ViewScore(psnr(color, image, mask), ssim(color, image, mask), float(mask.mean())), \
+        return ViewScore(float("nan"), float("nan"), 0.0, mask), (color * 255).astype(np.uint8)
+    return ViewScore(psnr(color, image, mask), ssim(color, image, mask), float(mask.mean()), mask), \
         (color * 255 + 0.5).astype(np.uint8)
 
 

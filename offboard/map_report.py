@@ -26,24 +26,27 @@ RENDERED_VIEWS = 4
 
 def evaluate_refinement(submaps: list[Submap], results: list[dict], merged: GaussianMap, input_log, flight_log,
                         intrinsics: PinholeIntrinsics, cfg: Config, renders_png: Optional[Path] = None) -> dict:
-    """Held-out PSNR / SSIM / coverage per refined submap (its adjusted map before, its refined map after), overall
-    (the mean over every held-out view) and of the merged map at the same views; ``renders_png``: a figure of a few
-    of them."""
+    """Held-out PSNR / SSIM / coverage per refined submap (its adjusted map before, its refined map after, each on its
+    render's silhouette; and after on the pixels covered before), overall (the mean over every held-out view) and of
+    the merged map at the same views; ``renders_png``: a figure of a few of them."""
     refined = {r["submap_id"]: r for r in results if r["status"] == "refined"}
     spans = {m.submap_id: (m.keyframes.stamps_ns, m.keyframes.T_world_cam) for m in submaps if m.submap_id in refined}
     camera = intrinsics.scaled(cfg.refine.render_scale)
     views = held_out_views(spans, input_log, flight_log, camera, cfg.refine.holdout_stride,
                            cfg.refine.holdout_per_submap)
     by_id = {m.submap_id: m for m in submaps}
-    per_submap, before_all, after_all, merged_all, shown = {}, [], [], [], []
+    per_submap, before_all, after_all, same_all, merged_all, shown = {}, [], [], [], [], []
     for sid in sorted(refined):
         mine = [v for v in views if v.submap_id == sid]
         after_map = load_ply(refined[sid]["out_ply"])
         before = [score_view(by_id[sid].gaussians, v) for v in mine]
         after = [score_view(after_map, v) for v in mine]
-        per_submap[sid] = {"before": mean_scores([s for s, _ in before]), "after": mean_scores([s for s, _ in after])}
+        same = [score_view(after_map, v, b.mask)[0] for v, (b, _) in zip(mine, before)]
+        per_submap[sid] = {"before": mean_scores([s for s, _ in before]), "after": mean_scores([s for s, _ in after]),
+                           "after_on_before_pixels": mean_scores(same)}
         before_all += [s for s, _ in before]
         after_all += [s for s, _ in after]
+        same_all += same
         merged_all += [score_view(merged, v)[0] for v in mine]
         if mine:
             shown.append((sid, mine[len(mine) // 2], before[len(mine) // 2], after[len(mine) // 2]))
@@ -51,7 +54,8 @@ def evaluate_refinement(submaps: list[Submap], results: list[dict], merged: Gaus
         step = max(1, len(shown) // RENDERED_VIEWS)
         plot_renders(shown[::step][:RENDERED_VIEWS], renders_png)
     return {"held_out_views": len(views), "per_submap": per_submap, "before": mean_scores(before_all),
-            "after": mean_scores(after_all), "merged": mean_scores(merged_all)}
+            "after": mean_scores(after_all), "after_on_before_pixels": mean_scores(same_all),
+            "merged": mean_scores(merged_all)}
 
 
 def plot_renders(shown: list, path: Path) -> Path:
@@ -92,9 +96,11 @@ def refinement_markdown(results: list[dict], evaluation: Optional[dict], merged_
             lines.append(f"| {r['submap_id']} | skipped: {r['reason']} | | | |")
     if evaluation is not None:
         lines += ["", f"Held-out frames (not keyframes, from the input log; {evaluation['held_out_views']} views), PSNR "
-                  "/ SSIM masked by the render's silhouette:", "", "| submap | before | after |", "|---|---|---|"]
+                  "/ SSIM masked by the render's silhouette (and after on the pixels the map covered before):", "",
+                  "| submap | before | after | after, same pixels as before |", "|---|---|---|---|"]
         for sid, s in evaluation["per_submap"].items():
-            lines.append(f"| {sid} | {_fmt(s['before'])} | {_fmt(s['after'])} |")
-        lines += [f"| all | {_fmt(evaluation['before'])} | {_fmt(evaluation['after'])} |",
-                  f"| merged map at the same views | | {_fmt(evaluation['merged'])} |", "", "![renders](renders.png)"]
+            lines.append(f"| {sid} | {_fmt(s['before'])} | {_fmt(s['after'])} | {_fmt(s['after_on_before_pixels'])} |")
+        lines += [f"| all | {_fmt(evaluation['before'])} | {_fmt(evaluation['after'])} | "
+                  f"{_fmt(evaluation['after_on_before_pixels'])} |",
+                  f"| merged map at the same views | | {_fmt(evaluation['merged'])} | |", "", "![renders](renders.png)"]
     return "\n".join(lines) + "\n"

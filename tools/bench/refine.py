@@ -92,7 +92,8 @@ def main() -> None:
                                                  out, log, out / "renders.png" if run == 0 else None)
             rows.append(f"| {name} | {run + 1} | {ids} | {ev['held_out_views']} | {_fmt(ev['before'])} | "
                         f"{_fmt(ev['after'])} | {ev['after']['psnr'] - ev['before']['psnr']:+.2f} dB | "
-                        f"{_fmt(ev['merged'])} |")
+                        f"{_fmt(ev['after_on_before_pixels'])} | "
+                        f"{ev['after_on_before_pixels']['psnr'] - ev['before']['psnr']:+.2f} dB | {_fmt(ev['merged'])} |")
             done = [r for r in results if r["status"] == "refined"]
             per_1000 = [1000 * r["seconds"] / r["iterations"] for r in done]
             time_rows.append(f"| {name} | {run + 1} | {np.mean([r['gaussians_before'] for r in done]):.0f} | "
@@ -119,8 +120,9 @@ def main() -> None:
             projection = ", ".join(f"{n}: {projected_wall_s(tasks, n, overhead):.0f} s" for n in (4, 8, 16))
             ray_rows.append(f"| {name} | {len(chosen)} x {a.ray_iterations} | {walls[1]:.0f} s | {walls[2]:.0f} s | "
                             f"{walls[1] / walls[2]:.2f}x | {projection} |")
-    print("\nheld-out PSNR / SSIM (coverage), before / after refinement:\n\n| flight | run | submaps | views | before | "
-          "after | gain | merged map |\n|---|---|---|---|---|---|---|---|")
+    print("\nheld-out PSNR / SSIM (coverage), before / after refinement (each on its render's silhouette; and after on "
+          "the pixels the map covered before):\n\n| flight | run | submaps | views | before | after | gain | after, "
+          "same pixels | gain, same pixels | merged map |\n|---|---|---|---|---|---|---|---|---|---|")
     print("\n".join(rows))
     print("\nablation (seed 0):\n\n| flight | refinement | before | after |\n|---|---|---|---|")
     print("\n".join(ablation_rows))

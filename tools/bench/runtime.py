@@ -17,10 +17,13 @@ process (so that its CPU use is measured alone).
 2. The transport alone: 600 frames at 10 Hz, 640x480 with a pass-through estimator (identity pose, no
    compute): latency, and the CPU time of the onboard side.
 
-With ``viewer.foxglove=true`` the onboard process serves the live view and a Foxglove client in this process
-subscribes to every topic for the whole run (the frame path's latency with the view on against off).
+With ``viewer.foxglove=true`` the onboard process serves the live view and a Foxglove client in its own process
+(``tools.bench.foxglove_client``, standing for the ground station) subscribes to every topic for the whole run;
+``--view-ab N`` runs the end-to-end flight N times each with the view off and on, interleaved, and prints the
+differences.
 
     python -m tools.bench.runtime [--frames N] [key.sub=value ...]
+    python -m tools.bench.runtime --view-ab 6      # the live view off / on, 6 interleaved pairs
 """
 from __future__ import annotations
 
@@ -31,7 +34,6 @@ import signal
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -97,7 +99,8 @@ def _run(cfg, estimator, tmp: Path, name: str, flight: Path):
     listener = _child(["tools.mavlink_listener", f"udpin:127.0.0.1:{MAVLINK}", "--out", str(received),
                        "--realtime-priority", priority], "listening")
     process = OnboardProcess(cfg, estimator, log_path=log).start()
-    viewer = FoxgloveClient(process.view.port) if process.view is not None else None
+    viewer = None if process.view is None else _child(["tools.bench.foxglove_client", str(process.view.port)],
+                                                       "subscribed")
     cpu0 = resource.getrusage(resource.RUSAGE_SELF)
     t0 = time.perf_counter()
     try:
@@ -112,50 +115,15 @@ def _run(cfg, estimator, tmp: Path, name: str, flight: Path):
         wall = time.perf_counter() - t0
         cpu1 = resource.getrusage(resource.RUSAGE_SELF)
         final = process.stop()
-        if viewer is not None:
-            print(f"  foxglove client received {viewer.stop()} messages", flush=True)
+        if viewer is not None:  # it ends when the server closes
+            out, _ = viewer.communicate(timeout=10)
+            print(f"  foxglove client (its own process): {out.split()[-1]} messages received", flush=True)
         listener.send_signal(signal.SIGTERM)
         listener.communicate(timeout=10)
     cpu = (cpu1.ru_utime - cpu0.ru_utime) + (cpu1.ru_stime - cpu0.ru_stime)
     odometry = [m for m in _jsonl(received) if m["mavpackettype"] == "ODOMETRY"]
     sent = {r["stamp_ns"] // 1000: r["published_ns"] for r in _jsonl(published)}
     return final, log, odometry, sent, cpu, wall
-
-
-class FoxgloveClient:
-    """A Foxglove WebSocket client in a thread that subscribes to every channel and reads all it gets (the live view
-    under load, as a team watching the flight would load it)."""
-
-    def __init__(self, port: int) -> None:
-        self.messages = 0
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, args=(port,), daemon=True)
-        self._thread.start()
-
-    def _run(self, port: int) -> None:
-        from websockets.exceptions import ConnectionClosed
-        from websockets.sync.client import connect
-
-        with connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"], open_timeout=10) as ws:
-            while not self._stop.is_set():
-                try:
-                    m = ws.recv(timeout=0.5)
-                except TimeoutError:
-                    continue
-                except ConnectionClosed:  # the onboard process stopped (the end of the run)
-                    return
-                if isinstance(m, str):
-                    d = json.loads(m)
-                    if d.get("op") == "advertise":
-                        ws.send(json.dumps({"op": "subscribe", "subscriptions": [
-                            {"id": 1000 + c["id"], "channelId": c["id"]} for c in d["channels"]]}))
-                else:
-                    self.messages += 1
-
-    def stop(self) -> int:
-        self._stop.set()
-        self._thread.join(5)
-        return self.messages
 
 
 WARMUP_FRAMES = 5  # the first frames after the Zenoh route opens (10-50 ms): reported apart from the percentiles
@@ -201,23 +169,62 @@ def _print_stages(rows: np.ndarray) -> None:
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--frames", type=int, default=400)
+    p.add_argument("--view-ab", type=int, default=0, metavar="N",
+                   help="instead: N pairs of end-to-end runs with the live view off and on, interleaved (off on, on "
+                        "off, ...), and the difference of each pair")
     p.add_argument("overrides", nargs="*", metavar="key.sub=value",
                    help="config overrides of both runs, e.g. zenoh.realtime_priority=null (normal scheduling)")
-    a = p.parse_args(argv)
+    a = p.parse_intermixed_args(argv)
     with tempfile.TemporaryDirectory(prefix="lsg-bench-runtime-") as tmp:
-        _bench(Path(tmp), a.frames, a.overrides)
+        if a.view_ab:
+            _view_ab(Path(tmp), a.frames, a.overrides, a.view_ab)
+        else:
+            _bench(Path(tmp), a.frames, a.overrides)
 
 
-def _bench(tmp: Path, frames: int, overrides: list[str]) -> None:
+def _setup(tmp: Path, frames: int, overrides: list[str]):
+    """The benchmark's overrides, the indoor config with them and its simulated flight; prints the machine's stalls."""
     over = [f"sim.trajectory.num_frames={frames}", f"zenoh.listen=['{ENDPOINT}']",
-            f"mavlink.connection=udpout:127.0.0.1:{MAVLINK}"]
-    cfg = load_config(REPO / "configs" / "sim_indoor.yaml", [*over, *overrides])
+            f"mavlink.connection=udpout:127.0.0.1:{MAVLINK}", *overrides]
+    cfg = load_config(REPO / "configs" / "sim_indoor.yaml", over)
     flight = tmp / "flight.mcap"
     record_simulation(cfg, flight)
     late = scheduler_stalls()
     print(f"this machine, idle, 1 ms sleeps: overshoot p50 {np.percentile(late, 50):.2f} / p99 "
           f"{np.percentile(late, 99):.2f} / max {late.max():.1f} ms; {100 * np.mean(late > 5):.2f} % late by > 5 ms\n")
+    return over, cfg, flight
 
+
+def _view_ab(tmp: Path, frames: int, overrides: list[str], pairs: int) -> None:
+    """``pairs`` pairs of end-to-end runs, live view off / on (a Foxglove client in its own process on every topic),
+    the order alternating so that a machine slowing over the runs favours neither; p50 / p99 of the total."""
+    over, cfg_off, flight = _setup(tmp, frames, overrides)
+    cfg_on = load_config(REPO / "configs" / "sim_indoor.yaml", [*over, "viewer.foxglove=true", "viewer.port=0"])
+    table, diffs = [], []
+    for pair in range(pairs):
+        order = ("off", "on") if pair % 2 == 0 else ("on", "off")
+        got = {}
+        for view in order:
+            cfg = cfg_on if view == "on" else cfg_off
+            _, log, odometry, sent, _, _ = _run(cfg, StereoOdometry(cfg), tmp, f"ab{pair}-{view}", flight)
+            total = _stages(log, odometry, sent)[WARMUP_FRAMES:, TOTAL]
+            got[view] = (np.percentile(total, 50), np.percentile(total, 99), len(total))
+        diffs.append((got["on"][0] - got["off"][0], got["on"][1] - got["off"][1]))
+        table.append(f"| {pair + 1} | {' then '.join(order)} | {got['off'][0]:.1f} / {got['off'][1]:.1f} | "
+                     f"{got['on'][0]:.1f} / {got['on'][1]:.1f} | {diffs[-1][0]:+.1f} / {diffs[-1][1]:+.1f} | "
+                     f"{got['off'][2]} / {got['on'][2]} |")
+        print(table[-1], flush=True)
+    d = np.array(diffs)
+    print(f"\nframe published -> ODOMETRY received, live view off vs on (ms), {frames} frames a run:\n\n"
+          "| pair | order | off p50 / p99 | on p50 / p99 | on - off p50 / p99 | frames with a pose off / on |\n"
+          "|---|---|---|---|---|---|")
+    print("\n".join(table))
+    print(f"\nmedian difference on - off: p50 {np.median(d[:, 0]):+.1f} ms, p99 {np.median(d[:, 1]):+.1f} ms "
+          f"(range p50 {d[:, 0].min():+.1f} .. {d[:, 0].max():+.1f}, p99 {d[:, 1].min():+.1f} .. {d[:, 1].max():+.1f})")
+
+
+def _bench(tmp: Path, frames: int, overrides: list[str]) -> None:
+    over, cfg, flight = _setup(tmp, frames, overrides)
     final, log, odometry, sent, _, _ = _run(cfg, StereoOdometry(cfg), tmp, "e2e", flight)
     rows = _stages(log, odometry, sent)
     print(f"end to end, {len(rows)} of {frames} frames with a pose (dropped {final['frames']['dropped_queue']}), "
@@ -225,7 +232,7 @@ def _bench(tmp: Path, frames: int, overrides: list[str]) -> None:
     _print_stages(rows)
 
     cfg10 = load_config(REPO / "configs" / "sim_indoor.yaml",
-                        [*over, *overrides, "rig.rate_hz=10", "sim.trajectory.num_frames=600"])
+                        [*over, "rig.rate_hz=10", "sim.trajectory.num_frames=600"])
     flight10 = tmp / "flight10.mcap"
     record_simulation(cfg10, flight10, with_depth=False)
     final, log, odometry, sent, cpu, wall = _run(cfg10, PassThrough(), tmp, "transport", flight10)
