@@ -25,7 +25,7 @@ from onboard.splat.gaussians import GaussianMap
 from onboard.splat.render import render
 
 from .evaluation.image_metrics import psnr, ssim
-from .refinement import resize_rgb
+from .refine.structure import resize_rgb
 
 SILHOUETTE_MASK = 0.5
 

@@ -18,7 +18,7 @@ from onboard.splat.ply import save_ply
 from .loop_evaluation import evaluate_loops, ground_truth_in_estimate_frame
 from .map_report import evaluate_refinement, refinement_markdown
 from .outputs import write_outputs
-from .refine_flight import merged_map, refine_submaps
+from .refine.flight import merged_map, refine_submaps
 from .run import OffboardResult, close_loops
 
 Progress = Callable[[str], None]

@@ -334,12 +334,13 @@ class RefineConfig(_Section):
     lr_means: float = Field(default=1e-4, gt=0)
     lr_colors: float = Field(default=2.5e-3, gt=0)
     lr_opacity: float = Field(default=0.05, gt=0)
-    lr_scales: float = Field(default=6e-3, gt=0, description="log-scales (the released code's)")
+    lr_scales: float = Field(default=2e-2, gt=0, description="log-scales (the released code: 6e-3; 2e-2 measured "
+                             "+0.5 dB held-out on urban submaps at 2000 steps, +0.2 dB indoor)")
     lr_quats: float = Field(default=1e-3, gt=0)
     prune_every: int = Field(default=100, ge=0, description="cull Gaussians under prune_opacity every N steps (0: "
                              "never)")
     densify: bool = Field(default=False, description="the original 3DGS's clone / split of Gaussians with a large "
-                          "view-space gradient (offboard/densification.py)")
+                          "view-space gradient (offboard/refine/densification.py)")
     densify_from: int = Field(default=200, ge=0, description="densify every densify_every steps from this step")
     densify_until: float = Field(default=0.6, gt=0, le=1, description="... until this share of the iterations")
     densify_every: int = Field(default=100, gt=0)

@@ -1,9 +1,9 @@
-"""offboard/densification.py: Gaussians with a large view-space gradient are cloned when small and split when large
-(the original 3DGS's rule), within the cap, with the optimizer kept in step; the statistic is the NDC gradient norm."""
+"""offboard/refine/densification.py: Gaussians with a large view-space gradient are cloned when small and split when
+large (the original 3DGS's rule), within the cap, with the optimizer kept in step; the statistic is the NDC gradient norm."""
 import numpy as np
 import torch
 
-from offboard.densification import GradientStats, densify, scene_extent
+from offboard.refine.densification import GradientStats, densify, scene_extent
 from onboard.geometry.camera import PinholeIntrinsics
 from onboard.splat.gaussians import GaussianMap
 from onboard.splat.render import render

@@ -1,4 +1,4 @@
-"""offboard/refine_flight.py and offboard/executor.py: per-submap refinement tasks on the local pool and on a local
+"""offboard/refine/flight.py and offboard/executor.py: per-submap refinement tasks on the local pool and on a local
 Ray cluster give identical maps for the same seed; the merged PLY holds every submap's Gaussians in the optimised
 frame and reads in plyfile with the 3DGS property names; a submap that fails validation is skipped and reported."""
 import os
@@ -14,7 +14,7 @@ import pytest
 from plyfile import PlyData
 
 from offboard.outputs import write_outputs
-from offboard.refine_flight import merge_maps, merged_map, refine_submaps
+from offboard.refine.flight import merge_maps, merged_map, refine_submaps
 from offboard.run import close_loops, flight_config
 from onboard.splat.ply import FLOAT_FIELDS, load_ply, save_ply
 from onboard.submap.format import submap_folder

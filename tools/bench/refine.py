@@ -25,7 +25,7 @@ import numpy as np
 
 from offboard.map_report import evaluate_refinement
 from offboard.outputs import write_outputs
-from offboard.refine_flight import merged_map, refine_submaps
+from offboard.refine.flight import merged_map, refine_submaps
 from offboard.run import close_loops, flight_config
 from onboard.config import RigConfig
 from tools.bench.loops import fly

@@ -1,11 +1,11 @@
-"""offboard/refinement.py: spheres become ellipsoids without changing the image, refinement raises the held-out PSNR of
-a small simulated submap, and the scale regularisation shrinks the smallest axis."""
+"""offboard/refine/structure.py: spheres become ellipsoids without changing the image, refinement raises the held-out
+PSNR of a small simulated submap, and the scale regularisation shrinks the smallest axis."""
 import numpy as np
 import pytest
 import torch
 
 from offboard.evaluation.image_metrics import psnr
-from offboard.refinement import refine_gaussians, resize_rgb, to_ellipsoids, training_views
+from offboard.refine.structure import refine_gaussians, resize_rgb, to_ellipsoids, training_views
 from onboard.config import RefineConfig
 from onboard.splat.render import render
 

@@ -6,8 +6,8 @@ against the submap's keyframe images, poses frozen, one random keyframe per step
 
 (the scale term after ``refine.scale_warmup`` steps; scales in meters). Culling as the original 3DGS: Gaussians under
 ``refine.prune_opacity`` are removed every ``refine.prune_every`` steps; densification (``refine.densify``) clones and
-splits as the original 3DGS (:mod:`offboard.densification`), up to ``refine.densify_max_factor`` times the Gaussians
-the submap came with.
+splits as the original 3DGS (:mod:`offboard.refine.densification`), up to ``refine.densify_max_factor`` times the
+Gaussians the submap came with.
 """
 
 from __future__ import annotations

@@ -35,8 +35,8 @@ from onboard.splat.gaussians import GaussianMap
 from onboard.splat.ply import load_ply, save_ply
 from onboard.submap.format import Submap, read_submap, submap_folder
 
-from .executor import local_workers, run_tasks
-from .refinement import refine_gaussians, to_ellipsoids, training_views
+from ..executor import local_workers, run_tasks
+from .structure import refine_gaussians, to_ellipsoids, training_views
 
 Progress = Callable[[str], None]
 SEED_STRIDE = 100_003  # a prime: the submaps of neighbouring seeds get distinct streams
