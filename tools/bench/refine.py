@@ -7,10 +7,11 @@ spread over the flight (all: 0), ``--runs`` times with seeds 0, 1, ... (the rand
 held-out frames (input frames that were not keyframes, from the input log, at the onboard flight log's poses carried
 into the optimised frame; masked by the render's silhouette); the merged map at the same views. Then the ablation
 (spheres / ellipsoids / ellipsoids + scale regularisation, seed 0), and with ``--ray`` the same submaps as Ray tasks
-(1 thread each, ``--ray-iterations`` steps) on a local Ray cluster with 1 and 2 workers, with the wall time projected
-for N workers from the per-task times.
+(1 thread each, ``--ray-iterations`` steps) with 1 and then 2 workers on one local Ray cluster (its start-up timed
+apart), with the wall time projected for N workers from the per-task times.
 
     python -m tools.bench.refine urban|indoor|both [--runs 3] [--submaps 4] [--ray] [key.sub=value ...]
+    python -m tools.bench.refine both --runs 0 --ray     # the Ray table only
 """
 from __future__ import annotations
 
@@ -68,13 +69,39 @@ def refine_and_score(name: str, flight_dir: Path, result, chosen, overrides: lis
     return results, ev, wall
 
 
+def ray_row(name: str, flight_dir: Path, result, chosen, out: Path, overrides: list[str], iterations: int) -> str:
+    """The Ray table's row: ``chosen`` refined as Ray tasks (one thread each) with 1 and then 2 workers on one local
+    cluster started for both (its start-up timed apart: a deployment keeps its cluster running)."""
+    import ray
+
+    t = time.perf_counter()
+    ray.init(num_cpus=2, include_dashboard=False, logging_level="WARNING", log_to_driver=False)
+    start_s = time.perf_counter() - t
+    walls, tasks = {}, []
+    try:
+        for workers in (1, 2):
+            extra = [*overrides, "offboard.executor=ray", f"offboard.workers={workers}", "offboard.threads_per_task=1",
+                     f"refine.iterations={iterations}"]
+            cfg = flight_config(result.flight, extra)
+            t = time.perf_counter()
+            results = refine_submaps(flight_dir, chosen, out, result.keyframes.intrinsics, cfg)
+            walls[workers] = time.perf_counter() - t
+            tasks = [r["seconds"] for r in results if r["status"] == "refined"]
+    finally:
+        ray.shutdown()
+    overhead = max(0.0, walls[1] - sum(tasks))
+    projection = ", ".join(f"{n}: {projected_wall_s(tasks, n, overhead):.0f} s" for n in (4, 8, 16))
+    return (f"| {name} | {len(chosen)} x {iterations} | {start_s:.0f} s | {walls[1]:.0f} s | {walls[2]:.0f} s | "
+            f"{walls[1] / walls[2]:.2f}x | {projection} |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("flight", choices=("urban", "indoor", "both"))
-    ap.add_argument("--runs", type=int, default=3)
+    ap.add_argument("--runs", type=int, default=3, help="scored runs (seeds 0, 1, ...) and the ablation (0: neither)")
     ap.add_argument("--submaps", type=int, default=4, help="submaps refined per flight, evenly spread (0: all)")
     ap.add_argument("--ray", action="store_true", help="also time the tasks on Ray with 1 and 2 workers")
-    ap.add_argument("--ray-iterations", type=int, default=500)
+    ap.add_argument("--ray-iterations", type=int, default=1000)
     ap.add_argument("overrides", nargs="*", metavar="key.sub=value", help="on the offboard config")
     a = ap.parse_intermixed_args()
     names = ("urban", "indoor") if a.flight == "both" else (a.flight,)
@@ -102,37 +129,27 @@ def main() -> None:
             (out / f"run{run + 1}.json").write_text(json.dumps({"results": results, "evaluation": ev}, indent=1))
             if run == 0:
                 default = f"| {name} | {DEFAULT_ROW} | {_fmt(ev['before'])} | {_fmt(ev['after'])} |"
-        for label, extra in ABLATION.items():
-            _, ev, _ = refine_and_score(name, flight_dir, result, chosen, [*a.overrides, *extra, "gs.seed=0"], out, log)
-            ablation_rows.append(f"| {name} | {label} | {_fmt(ev['before'])} | {_fmt(ev['after'])} |")
-        ablation_rows.append(default)
+        if a.runs:  # the ablation's last row is run 1
+            for label, extra in ABLATION.items():
+                _, ev, _ = refine_and_score(name, flight_dir, result, chosen, [*a.overrides, *extra, "gs.seed=0"], out,
+                                            log)
+                ablation_rows.append(f"| {name} | {label} | {_fmt(ev['before'])} | {_fmt(ev['after'])} |")
+            ablation_rows.append(default)
         if a.ray:
-            walls, tasks = {}, []
-            for workers in (1, 2):
-                extra = [*a.overrides, "offboard.executor=ray", f"offboard.workers={workers}",
-                         "offboard.threads_per_task=1", f"refine.iterations={a.ray_iterations}"]
-                cfg = flight_config(result.flight, extra)
-                t = time.perf_counter()
-                results = refine_submaps(flight_dir, chosen, out, result.keyframes.intrinsics, cfg)
-                walls[workers] = time.perf_counter() - t
-                tasks = [r["seconds"] for r in results if r["status"] == "refined"]
-            overhead = max(0.0, walls[1] - sum(tasks))
-            projection = ", ".join(f"{n}: {projected_wall_s(tasks, n, overhead):.0f} s" for n in (4, 8, 16))
-            ray_rows.append(f"| {name} | {len(chosen)} x {a.ray_iterations} | {walls[1]:.0f} s | {walls[2]:.0f} s | "
-                            f"{walls[1] / walls[2]:.2f}x | {projection} |")
-    print("\nheld-out PSNR / SSIM (coverage), before / after refinement (each on its render's silhouette; and after on "
-          "the pixels the map covered before):\n\n| flight | run | submaps | views | before | after | gain | after, "
-          "same pixels | gain, same pixels | merged map |\n|---|---|---|---|---|---|---|---|---|---|")
-    print("\n".join(rows))
-    print("\nablation (seed 0):\n\n| flight | refinement | before | after |\n|---|---|---|---|")
-    print("\n".join(ablation_rows))
-    print("\ntime per submap per 1000 iterations (the offboard defaults: a local pool, one thread per task):\n\n"
-          "| flight | run | Gaussians per submap | "
-          "per 1000 iterations | wall |\n|---|---|---|---|---|")
-    print("\n".join(time_rows))
+            ray_rows.append(ray_row(name, flight_dir, result, chosen, out, a.overrides, a.ray_iterations))
+    if rows:
+        print("\nheld-out PSNR / SSIM (coverage), before / after refinement (each on its render's silhouette; and after "
+              "on the pixels the map covered before):\n\n| flight | run | submaps | views | before | after | gain | "
+              "after, same pixels | gain, same pixels | merged map |\n|---|---|---|---|---|---|---|---|---|---|")
+        print("\n".join(rows))
+        print("\nablation (seed 0):\n\n| flight | refinement | before | after |\n|---|---|---|---|")
+        print("\n".join(ablation_rows))
+        print("\ntime per submap per 1000 iterations (the offboard defaults: a local pool, one thread per task):\n\n"
+              "| flight | run | Gaussians per submap | per 1000 iterations | wall |\n|---|---|---|---|---|")
+        print("\n".join(time_rows))
     if ray_rows:
-        print("\nRay (local cluster, 1 thread per task):\n\n| flight | tasks | 1 worker | 2 workers | speed-up | "
-              "projected for N workers |\n|---|---|---|---|---|---|")
+        print("\nRay (one local cluster for both runs, 1 thread per task):\n\n| flight | tasks | cluster start | 1 worker "
+              "| 2 workers | speed-up | projected for N workers |\n|---|---|---|---|---|---|---|")
         print("\n".join(ray_rows))
 
 
