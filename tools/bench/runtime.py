@@ -92,7 +92,8 @@ def _jsonl(path: Path) -> list[dict]:
 
 
 def _run(cfg, estimator, tmp: Path, name: str, flight: Path):
-    """Onboard process in this process, ``lsg replay`` and the MAVLink receiver as child processes.
+    """Onboard process in this process; ``lsg replay``, the MAVLink receiver and (view on) a Foxglove client as child
+    processes.
     Returns (final status, flight-log path, ODOMETRY messages received, {stamp_ns: published ns}, CPU s, wall s)."""
     received, published, log = tmp / f"{name}-mavlink.jsonl", tmp / f"{name}-published.jsonl", tmp / f"{name}.mcap"
     priority = str(cfg.zenoh.realtime_priority or 0)  # the three programs alike; 0: normal scheduling
