@@ -93,21 +93,34 @@ def held_out_views(keyframe_spans: dict[int, tuple[np.ndarray, np.ndarray]], inp
     return views
 
 
+def render_view(gaussians: GaussianMap, view: HeldOutView) -> tuple[np.ndarray, np.ndarray]:
+    """``gaussians`` rendered at ``view``: color (h, w, 3) float32 in [0, 1] and its silhouette > 0.5 (h, w) bool."""
+    with torch.no_grad():
+        out = render(gaussians, view.camera, view.T_world_cam)
+    return out.color.clamp(0, 1).numpy(), out.silhouette.numpy() > SILHOUETTE_MASK
+
+
+def score_render(color: np.ndarray, view: HeldOutView, mask: np.ndarray) -> ViewScore:
+    """PSNR / SSIM of a render ``color`` (h, w, 3) against ``view``'s image over ``mask`` (h, w) bool; nothing to
+    score: NaN."""
+    if not mask.any():
+        return ViewScore(float("nan"), float("nan"), 0.0, mask)
+    image = view.image.numpy()
+    return ViewScore(psnr(color, image, mask), ssim(color, image, mask), float(mask.mean()), mask)
+
+
+def to_uint8(color: np.ndarray) -> np.ndarray:
+    """A render's color (h, w, 3) in [0, 1] as uint8."""
+    return (color * 255 + 0.5).astype(np.uint8)
+
+
 def score_view(gaussians: GaussianMap, view: HeldOutView, mask: Optional[np.ndarray] = None
                ) -> tuple[ViewScore, np.ndarray]:
     """PSNR / SSIM of ``gaussians`` rendered at ``view`` against its image over ``mask`` (h, w) bool (default: the
     render's silhouette > 0.5; another render's mask compares two maps on the same pixels) and the render (h, w, 3)
     uint8. Nothing to score: NaN."""
-    with torch.no_grad():
-        out = render(gaussians, view.camera, view.T_world_cam)
-    color = out.color.clamp(0, 1).numpy()
-    if mask is None:
-        mask = out.silhouette.numpy() > SILHOUETTE_MASK
-    image = view.image.numpy()
-    if not mask.any():
-        return ViewScore(float("nan"), float("nan"), 0.0, mask), (color * 255).astype(np.uint8)
-    return ViewScore(psnr(color, image, mask), ssim(color, image, mask), float(mask.mean()), mask), \
-        (color * 255 + 0.5).astype(np.uint8)
+    color, silhouette = render_view(gaussians, view)
+    return score_render(color, view, silhouette if mask is None else mask), to_uint8(color)
 
 
 def mean_scores(scores: list[ViewScore]) -> dict:

@@ -19,7 +19,7 @@ from onboard.splat.gaussians import GaussianMap  # noqa: E402
 from onboard.splat.ply import load_ply  # noqa: E402
 from onboard.submap.format import Submap  # noqa: E402
 
-from .map_evaluation import held_out_views, mean_scores, score_view  # noqa: E402
+from .map_evaluation import held_out_views, mean_scores, render_view, score_render, score_view, to_uint8  # noqa: E402
 
 RENDERED_VIEWS = 4
 
@@ -40,8 +40,9 @@ def evaluate_refinement(submaps: list[Submap], results: list[dict], merged: Gaus
         mine = [v for v in views if v.submap_id == sid]
         after_map = load_ply(refined[sid]["out_ply"])
         before = [score_view(by_id[sid].gaussians, v) for v in mine]
-        after = [score_view(after_map, v) for v in mine]
-        same = [score_view(after_map, v, b.mask)[0] for v, (b, _) in zip(mine, before)]
+        renders = [render_view(after_map, v) for v in mine]  # scored on its own silhouette and on the one before
+        after = [(score_render(c, v, m), to_uint8(c)) for v, (c, m) in zip(mine, renders)]
+        same = [score_render(c, v, b.mask) for v, (c, _), (b, _) in zip(mine, renders, before)]
         per_submap[sid] = {"before": mean_scores([s for s, _ in before]), "after": mean_scores([s for s, _ in after]),
                            "after_on_before_pixels": mean_scores(same)}
         before_all += [s for s, _ in before]
