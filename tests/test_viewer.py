@@ -43,18 +43,25 @@ def test_a_headless_browser_shows_the_map(tmp_path):
     poses = np.stack([make_pose(np.eye(3), [0.1 * i, 0, 0]) for i in range(5)])
     port = _free_port()
     server = serve_map(red, poses, "127.0.0.1", port, verbose=False)
+    red_share = 0.0
     try:
-        shot = tmp_path / "view.png"
-        subprocess.run([CHROMIUM, "--headless=new", "--no-sandbox", "--use-angle=swiftshader",
-                        "--enable-unsafe-swiftshader", "--window-size=800,600", "--virtual-time-budget=15000",
-                        f"--screenshot={shot}", f"http://127.0.0.1:{port}"], capture_output=True, timeout=180)
+        # A busy machine can spend a short virtual-time budget before the page's scripts and the splats have
+        # arrived (the screenshot is then the blank page): try again with a longer budget before failing.
+        for attempt, budget_ms in enumerate((15000, 40000, 90000)):
+            shot = tmp_path / f"view{attempt}.png"
+            subprocess.run([CHROMIUM, "--headless=new", "--no-sandbox", "--use-angle=swiftshader",
+                            "--enable-unsafe-swiftshader", "--window-size=800,600",
+                            f"--user-data-dir={tmp_path / 'profile'}", f"--virtual-time-budget={budget_ms}",
+                            f"--screenshot={shot}", f"http://127.0.0.1:{port}"], capture_output=True, timeout=240)
+            image = cv2.imread(str(shot))
+            assert image is not None, "no screenshot"
+            b, g, r = (image[..., i].astype(int) for i in range(3))
+            red_share = ((r > 150) & (g < 90) & (b < 90)).mean()
+            if red_share > 0.05:
+                break
     finally:
         server.stop()
-    image = cv2.imread(str(shot))
-    assert image is not None, "no screenshot"
-    b, g, r = (image[..., i].astype(int) for i in range(3))
-    assert ((r > 150) & (g < 90) & (b < 90)).mean() > 0.05  # the red map fills a good part of the page
-
+    assert red_share > 0.05  # the red map fills a good part of the page
 
 def test_view_refuses_a_folder_without_a_map(tmp_path):
     with pytest.raises(SystemExit, match="map.ply does not exist"):
