@@ -65,6 +65,8 @@ def test_tracking_converges_from_5cm_2deg(scene, render_loss, warp_loss):
     t, r = _errors(result.T_world_cam)
     assert result.accepted and result.loss_best < result.loss_start
     assert t < 0.005 and r < 0.1, (t, r)
+    R = result.T_world_cam[:3, :3]  # a rotation to float64 precision (it is optimised in float32)
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
 
 
 def test_a_jump_is_rejected_and_the_start_pose_stands(scene):

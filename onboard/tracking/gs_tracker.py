@@ -29,7 +29,7 @@ import torch
 from ..config import TrackingConfig
 from ..frontend.features import DescriptorMap
 from ..geometry.camera import PinholeIntrinsics
-from ..geometry.se3 import rotation_angle_deg, transform_points
+from ..geometry.se3 import orthonormalize, rotation_angle_deg, transform_points
 from ..mapping.losses import masked_l1
 from ..mapping.view import MappingView
 from ..splat.gaussians import GaussianMap
@@ -164,6 +164,7 @@ def track(gaussians: GaussianMap, view: MappingView, T_start: np.ndarray, warp: 
                               start_loss, start_loss, iterations, coverage, seconds)
     with torch.no_grad():
         T = _pose(T0, torch.as_tensor(best[1], dtype=dtype)).numpy().astype(np.float64)
+    T[:3, :3] = orthonormalize(T[:3, :3])  # made in float32: corrections chained over a flight must stay rotations
     step = np.linalg.inv(T_start) @ T
     if np.linalg.norm(step[:3, 3]) > cfg.max_jump_m or rotation_angle_deg(step[:3, :3]) > cfg.max_jump_deg:
         return TrackingResult(np.asarray(T_start, np.float64).copy(), False, "jump", start_loss, best[0], iterations,

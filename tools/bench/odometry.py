@@ -10,7 +10,8 @@ thread timing; the onboard process builds them in the background (tools.bench.ru
 (``gs.enabled=false``): the Gaussian map's figures are tools.bench.slam's. Results and
 reports go to runs/bench_odometry/<flight>/.
 
-    python -m tools.bench.odometry [--frames N]   (N caps both flights, for a quick look)
+    python -m tools.bench.odometry [--frames N] [key=value ...]   (N caps both flights, for a quick look; the
+                                                                  overrides apply to both flights' configs)
 """
 from __future__ import annotations
 
@@ -30,6 +31,7 @@ FLIGHTS = {"urban (KITTI 00 path)": ("sim_urban.yaml", 1000), "drone (EuRoC V1_0
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--frames", type=int, help="cap the number of frames of each flight")
+    p.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides for both flights")
     a = p.parse_args(argv)
     cv2.setNumThreads(2)
     rows = []
@@ -37,7 +39,7 @@ def main(argv: list[str] | None = None) -> None:
         n = min(frames, a.frames or frames)
         # keyframes built in line (not in the background): the estimator's accuracy, free of timing effects
         cfg = load_config(REPO / "configs" / config, [f"sim.trajectory.num_frames={n}", "odometry.async_keyframes=false",
-                                                          "gs.enabled=false"])
+                                                          "gs.enabled=false", *a.overrides])
         sim = StereoSimulator(cfg)
         out = REPO / "runs" / "bench_odometry" / config.removesuffix(".yaml")
         # rendering is not timed: the odometry's own clock measures each frame
