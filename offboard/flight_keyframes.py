@@ -24,7 +24,8 @@ from onboard.submap.format import Submap, decode_image
 class FlightNode:
     """One keyframe of the flight. submaps: the ids of the submaps holding it (two at a boundary); rows: its position
     in each of those submaps' keyframe databases; segment: the flight segment it belongs to; edge_quality: the
-    odometry's quality of the chain from the previous node (0: restarted, no edge)."""
+    odometry's quality of the chain from the previous node (0: restarted, no edge); edge_T (4, 4): the odometry's own
+    pose of this node in the previous node's camera (identity where there is no edge)."""
 
     keyframe_id: int
     stamp_ns: int
@@ -33,6 +34,7 @@ class FlightNode:
     segment: int
     submaps: list[int] = field(default_factory=list)
     rows: list[int] = field(default_factory=list)
+    edge_T: np.ndarray = field(default_factory=lambda: np.eye(4))
 
 
 class FlightKeyframes:
@@ -58,7 +60,8 @@ class FlightKeyframes:
                 restarted = last is None or last.segment != segment
                 self.nodes.append(FlightNode(int(db.ids[row]), int(db.stamps_ns[row]),
                                              db.T_world_cam[row].copy(), 0.0 if restarted else float(db.edge_quality[row]),
-                                             segment, [m.submap_id], [row]))
+                                             segment, [m.submap_id], [row],
+                                             np.eye(4) if restarted else db.edge_T[row].copy()))
 
     def __len__(self) -> int:
         return len(self.nodes)
@@ -67,6 +70,11 @@ class FlightKeyframes:
     def poses(self) -> np.ndarray:
         """(M, 4, 4) every node's T_world_cam."""
         return np.array([n.T_world_cam for n in self.nodes]).reshape(-1, 4, 4)
+
+    @property
+    def odometry_edges_T(self) -> np.ndarray:
+        """(M, 4, 4) every node's ``edge_T``: the odometry's relative motion into it from the node before."""
+        return np.array([n.edge_T for n in self.nodes]).reshape(-1, 4, 4)
 
     @property
     def stamps_ns(self) -> np.ndarray:

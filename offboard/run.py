@@ -145,8 +145,9 @@ def close_loops(flight_dir: str | Path, overrides: list[str] | tuple[str, ...] =
              f"refined by registration")
 
     starts = frozenset(i for i, n in enumerate(keyframes.nodes) if i == 0 or n.segment != keyframes.nodes[i - 1].segment)
+    measured = keyframes.odometry_edges_T if cfg.pose_graph.odometry_edges == "odometry" else None
     edges = odometry_edges(keyframes.poses, np.array([n.edge_quality for n in keyframes.nodes]), cfg.pose_graph,
-                           breaks=starts)
+                           breaks=starts, measured=measured)
     edges += [Edge(lp.match, lp.query, lp.T_match_query, lp.sigmas, loop=True) for lp in accepted]
     graph = optimize(keyframes.poses, edges, cfg.pose_graph, segment_starts=starts)
     t = _stage(seconds, "graph", t)

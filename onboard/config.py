@@ -307,6 +307,10 @@ class PoseGraphConfig(_Section):
     broken_edge_sigma_m: float = Field(default=10.0, gt=0, description="an edge across a restarted pose chain "
                                        "(quality 0): barely constrains")
     broken_edge_sigma_deg: float = Field(default=30.0, gt=0)
+    odometry_edges: Literal["odometry", "kept"] = Field(default="odometry", description="what an odometry edge "
+                                                        "measures: the drone odometry's own motion between the two "
+                                                        "keyframes (edge_T), or the difference of the poses they kept "
+                                                        "(tracked on the map where they were)")
     robust_kernel: Literal["cauchy", "huber", "gnc", "none"] = Field(default="cauchy", description="the loop edges' "
                                                                       "robust cost (see offboard/pose_graph/graph.py)")
     kernel_width: float = Field(default=3.0, gt=0, description="cauchy / huber: the final width, in sigmas of the "

@@ -86,3 +86,16 @@ def test_a_segment_break_leaves_no_odometry_edge():
     poses = square_loop()[:6]
     edges = odometry_edges(poses, np.ones(6), PoseGraphConfig(), breaks=frozenset({3}))
     assert [(e.i, e.j) for e in edges] == [(0, 1), (1, 2), (3, 4), (4, 5)]
+
+
+def test_odometry_edges_measured_apart_from_the_poses_are_what_the_graph_keeps():
+    # the kept poses are 3 % short (as poses tracked on a biased map can be); the odometry measured the true motion
+    truth = square_loop()
+    kept = drifted(truth, yaw_deg_per_step=0.0, scale=0.97)
+    measured = np.array([np.eye(4)] + [inverse(a) @ b for a, b in zip(truth[:-1], truth[1:])])
+    edges = odometry_edges(kept, np.ones(len(kept)), PoseGraphConfig(), measured=measured)
+    np.testing.assert_allclose(edges[5].T_i_j, measured[6])
+    result = optimize(kept, edges, PoseGraphConfig())
+    assert _position_errors(result.poses, truth).max() < 1e-3  # the chain of measured edges, not the kept poses
+    from_poses = odometry_edges(kept, np.ones(len(kept)), PoseGraphConfig())
+    assert np.linalg.norm(from_poses[5].T_i_j[:3, 3]) == pytest.approx(0.97 * SIDE / PER_SIDE)

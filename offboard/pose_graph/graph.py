@@ -2,6 +2,13 @@
 sigmas from their quality, loop edges under a robust cost so that a false loop cannot bend the map, Levenberg-
 Marquardt.
 
+The odometry edges (``pose_graph.odometry_edges``): ``odometry`` (default), the drone odometry's own motion between
+the two keyframes (the keyframe database's ``edge_T``); ``kept``, the difference of the poses the keyframes kept
+(tracked on the onboard map where they were). The onboard map's tracking is not independent of the poses before it
+(the map was built from them) and, fitted with the few iterations a drone's CPU affords, can bias the motion: on the
+indoor loop flight the kept poses come out 0.9 % short and the odometry's are not (ATE after closure 0.040 m with
+``kept``, 0.013 m with ``odometry``).
+
 The robust cost on the loop edges (``pose_graph.robust_kernel``): ``cauchy`` (default) or ``huber``, an M-estimator
 graduated from a width where it is flat (least squares: there a true loop's residual is small however far the drift
 carried the poses; from the onboard poses a long drift makes every true loop look like an outlier) down to
@@ -15,6 +22,7 @@ are in GTSAM's Pose3 tangent order: rotation (rad) x 3, then translation (m) x 3
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Optional
 
 import gtsam
 import numpy as np
@@ -66,14 +74,15 @@ def odometry_sigmas(T_i_j: np.ndarray, quality: float, cfg: PoseGraphConfig) -> 
 
 
 def odometry_edges(poses: np.ndarray, qualities: np.ndarray, cfg: PoseGraphConfig,
-                   breaks: frozenset[int] = frozenset()) -> list[Edge]:
-    """Edges between consecutive poses (M, 4, 4), measured by the poses themselves, with qualities (M,) (entry j:
-    the chain from j - 1 to j); no edge into a node in ``breaks`` (a new flight segment: another origin)."""
+                   breaks: frozenset[int] = frozenset(), measured: Optional[np.ndarray] = None) -> list[Edge]:
+    """Edges between consecutive poses (M, 4, 4), with qualities (M,) (entry j: the chain from j - 1 to j); no edge
+    into a node in ``breaks`` (a new flight segment: another origin). Each edge is ``measured[j]`` (M, 4, 4: node j in
+    node j - 1's camera, e.g. the odometry's own motion) when given, else the difference of the two poses."""
     edges = []
     for j in range(1, len(poses)):
         if j in breaks:
             continue
-        T = inverse(poses[j - 1]) @ poses[j]
+        T = inverse(poses[j - 1]) @ poses[j] if measured is None else np.asarray(measured[j], np.float64)
         edges.append(Edge(j - 1, j, T, odometry_sigmas(T, float(qualities[j]), cfg)))
     return edges
 

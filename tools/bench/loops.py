@@ -8,7 +8,8 @@ and then closed ``--runs`` times:
 - ``urban``: the urban drive along the whole KITTI 00 path (4541 frames at 10 Hz, 320x240, 3.6 km; the real
   trajectory revisits its streets many times);
 - ``indoor``: the indoor flight around the simulator's procedural loop (an 8 m rounded square at 1 m/s, 1.5 m up,
-  twice round: 1200 frames at 20 Hz, 320x240).
+  twice round: 1200 frames at 20 Hz, 640x480, the rig's own resolution: at 320x240 the stereo depth's noise leaves
+  the odometry ~2 % short, a scale error loops cannot observe).
 
 Prints per flight and run: loops accepted, false loops (off by > 1 m or 5 deg from the ground truth's relative pose),
 recall (revisits within 5 m and 30 deg with an accepted loop), ATE RMSE of the keyframes before / after; the
@@ -37,11 +38,11 @@ from tools.main_job import SilentProgress, fly_flight, render_or_reuse
 
 REPO = Path(__file__).resolve().parents[2]
 OUT = REPO / "runs" / "bench_loops"
-# 320x240 (the store benchmark's flights): at 640x480 the mapping process maps one mapping keyframe in seven on
-# these 2 cores, and only mapped keyframes enter the keyframe database loop closure searches
+# urban at 320x240 (the store benchmark's flight: 4541 frames), indoor at the rig's 640x480; keyframes the mapping
+# process has no time for are catalogued (in the keyframe database at their odometry pose, without Gaussians)
 FLIGHTS = {
     "urban": ("sim_urban.yaml", [*SMALL["urban"], "sim.trajectory.num_frames=4541"]),
-    "indoor": ("sim_indoor.yaml", [*SMALL["indoor"], "sim.trajectory.kind=loop", "sim.trajectory.size_m=8.0",
+    "indoor": ("sim_indoor.yaml", ["sim.trajectory.kind=loop", "sim.trajectory.size_m=8.0",
                                    "sim.trajectory.speed_mps=1.0", "sim.trajectory.altitude_m=1.5",
                                    "sim.trajectory.num_frames=1200"]),
 }
@@ -83,7 +84,7 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--refly", action="store_true", help="fly the flight again even when its folder is there")
     ap.add_argument("overrides", nargs="*", metavar="key.sub=value", help="on the offboard config")
-    a = ap.parse_args()
+    a = ap.parse_intermixed_args()
     names = ("urban", "indoor") if a.flight == "both" else (a.flight,)
     rows, loop_rows, stage_rows, inject_rows = [], [], [], []
     for name in names:
