@@ -1,6 +1,6 @@
 """Offboard structure refinement on the loop-closure benchmark's flights (``tools.bench.loops``: flown once through
-``lsg onboard``, urban at 320x240, indoor at 640x480; flown here when missing): held-out PSNR / SSIM before / after, the paper's ablation, time
-per submap, and the per-submap tasks on Ray with 1 and 2 workers.
+``lsg onboard``, urban at 320x240, indoor at 640x480; flown here when missing): held-out PSNR / SSIM before / after,
+the paper's ablation, time per submap, and the per-submap tasks on Ray with 1 and 2 workers.
 
 Per flight: loop closure, pose graph and Gaussian adjustment once; then refinement of ``--submaps`` submaps evenly
 spread over the flight (all: 0), ``--runs`` times with seeds 0, 1, ... (the random keyframe order per step), scored on
