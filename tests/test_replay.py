@@ -99,10 +99,11 @@ def test_replay_reads_each_frame_just_before_it_is_due_not_while_the_last_one_is
     walls = np.array([w for _, w in r["published"]], dtype=np.int64)
     stamps = np.array([s for s, _ in r["published"]], dtype=np.int64)
     assert r["sent"] == 5
-    # On time: each put after the first within 10 ms of the recording's timing (20 Hz, one 100 ms gap), measured from
-    # the second; the first (its read also opens the log) within 50 ms
+    # On time: each put after the first within 20 ms of the recording's timing (20 Hz, one 100 ms gap: well inside its
+    # 50 ms slot; a CI machine under load was seen waking a sleep 11 ms late), measured from the second; the first
+    # (its read also opens the log) within 50 ms
     offset_ms = ((walls - walls[0]) - (stamps - stamps[0])) / 1e6
-    assert np.all(np.abs(offset_ms[1:] - offset_ms[1]) < 10) and abs(offset_ms[1]) < 50, offset_ms
+    assert np.all(np.abs(offset_ms[1:] - offset_ms[1]) < 20) and abs(offset_ms[1]) < 50, offset_ms
     # Once the pace is known (from the second put), the next read starts after the put (puts 50 ms apart, a read
     # 5-35 ms depending on the machine), not right after it.
     gaps_ms = (np.array(log.read_starts[2:5]) - walls[1:4]) / 1e6
