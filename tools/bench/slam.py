@@ -11,7 +11,8 @@ SLAMs side by side over the first ``--ablation-frames`` of each flight (default:
 Prints: ATE RMSE (SE(3)-aligned) of the mapping keyframes (odometry vs GS-tracked) and of every frame's pose (the
 MAVLink stream, with and without the correction); the ablation; PSNR / SSIM of held-out frames (every 7th frame but every
 35th, not keyframes, at most 30: posed by the corrected odometry, then tracked against the final map with the color
-loss; masked by silhouette > 0.99); CPU time per mapping keyframe and Gaussians. The map is one submap here
+loss; masked by silhouette > 0.99); the error of each step between consecutive mapping keyframes (RPE, odometry vs
+GS-tracked) and how far tracking moved the poses from their prior; CPU time per mapping keyframe and Gaussians. The map is one submap here
 (``submap.length_m`` 10^6): the held-out frames are rendered against the whole flight's map.
 Writes runs/bench_slam/<flight>/: gaussians.ply, keyframes.tum, renders (render | real) and summary.json.
 
@@ -29,7 +30,7 @@ import numpy as np
 import torch
 
 from offboard.evaluation.image_metrics import psnr, ssim
-from offboard.evaluation.trajectory_metrics import associate_and_align, ate
+from offboard.evaluation.trajectory_metrics import associate_and_align, ate, rpe
 from onboard.config import Config, load_config
 from onboard.frontend.features import Features
 from onboard.frontend.keyframe_record import KeyframeRecord
@@ -67,6 +68,22 @@ def _ate(stamps, poses, gt) -> float:
     if len(stamps) < 3:
         return float("nan")
     return ate(associate_and_align((np.asarray(stamps), np.stack(poses)), gt))["rmse"]
+
+
+def _rpe_step(stamps, poses, gt) -> dict:
+    """Mean relative pose error between consecutive mapping keyframes: {'m': translation, 'deg': rotation}."""
+    if len(stamps) < 3:
+        return {"m": float("nan"), "deg": float("nan")}
+    r = rpe(associate_and_align((np.asarray(stamps), np.stack(poses)), gt, align="none"), delta=1)
+    return {"m": r["translation_m"]["mean"], "deg": r["rotation_deg"]["mean"]}
+
+
+def _correction_sizes(outcomes) -> dict:
+    """Median / 90th percentile / largest distance (m) of the tracked poses from their start (the prior)."""
+    d = [float(np.linalg.norm((np.linalg.inv(o.T_prior) @ o.T_world_cam)[:3, 3])) for o in outcomes if o.tracked]
+    if not d:
+        return {"median": float("nan"), "p90": float("nan"), "max": float("nan")}
+    return {"median": float(np.median(d)), "p90": float(np.percentile(d, 90)), "max": float(max(d))}
 
 
 def run_flight(name: str, config: str, frames: int, ablation_frames: int, out: Path, extra: list[str]) -> dict:
@@ -133,7 +150,10 @@ def summarise(name, variants, odo_frames, held_out, gt, out: Path, ablation_fram
          "ate_keyframes_odometry_m": _ate(kf_stamps, [o.T_odometry for o in outcomes], gt),
          "ate_keyframes_gs_m": _ate(kf_stamps, [o.T_world_cam for o in outcomes], gt),
          "ate_frames_odometry_m": _ate(*zip(*odo_frames), gt),
-         "ate_frames_corrected_m": _ate(*zip(*full.frames), gt)}
+         "ate_frames_corrected_m": _ate(*zip(*full.frames), gt),
+         "rpe_keyframe_step_odometry": _rpe_step(kf_stamps, [o.T_odometry for o in outcomes], gt),
+         "rpe_keyframe_step_gs": _rpe_step(kf_stamps, [o.T_world_cam for o in outcomes], gt),
+         "tracking_step_m": _correction_sizes(outcomes)}
     ablation = {}
     early = [o for o in outcomes if o.index < ablation_frames]
     ablation["prior only"] = _ate([o.stamp_ns for o in early], [o.T_odometry for o in early], gt)
@@ -213,6 +233,13 @@ def main(argv: list[str] | None = None) -> None:
         ab = s["ablation_ate_m"]
         print(f"| {s['flight']} ({s['ablation_frames']}) | {ab['prior only']:.3f} m | {ab['render only']:.3f} m | "
               f"{ab['warp only']:.3f} m | {ab['render + warp']:.3f} m |")
+    print("\n| flight | error per mapping-keyframe step (RPE, mean): odometry -> GS | tracked pose from its prior: "
+          "median / p90 / max |")
+    print("|---|---|---|")
+    for s in rows:
+        o, g, c = s["rpe_keyframe_step_odometry"], s["rpe_keyframe_step_gs"], s["tracking_step_m"]
+        print(f"| {s['flight']} | {1000 * o['m']:.1f} mm / {o['deg']:.3f} deg -> {1000 * g['m']:.1f} mm / "
+              f"{g['deg']:.3f} deg | {1000 * c['median']:.1f} / {1000 * c['p90']:.1f} / {1000 * c['max']:.1f} mm |")
     print("\n| flight | CPU s per mapping keyframe: match / track / seed / map | Gaussians seeded per keyframe | "
           "Gaussians at the end |")
     print("|---|---|---|---|")
