@@ -179,6 +179,9 @@ class TrackingConfig(_Section):
     render_loss: bool = Field(default=True, description="use L_render (off: warp loss alone, for the ablation)")
     warp_loss: bool = Field(default=True, description="use L_warp (off: render loss alone, for the ablation)")
     max_keypoint_depth_m: float = Field(default=30.0, gt=0, description="keypoints farther away are masked out")
+    warp_depth_agreement: float = Field(default=0.1, ge=0, description="keypoints whose rendered depth differs from "
+                                        "their keyframe's stereo depth by more than this share are masked out (the "
+                                        "map is blurred across depth edges, where keypoints lie); 0: off")
     min_coverage: float = Field(default=0.2, ge=0, le=1, description="less of the view under the silhouette mask: "
                                 "the map cannot track this keyframe (rejected)")
     patience: int = Field(default=8, ge=1, description="early stop after this many steps without a 0.1 % better loss")

@@ -1,5 +1,6 @@
 """Gaussian-splatting tracking: a pose 5 cm / 2 degrees off converges on a known map with the render loss alone,
-the warp loss alone and both; a rejected result keeps the start pose."""
+the warp loss alone and both; a rejected result keeps the start pose; keypoints whose rendered depth disagrees with
+the stereo depth are left out of the warp loss."""
 import numpy as np
 import pytest
 import torch
@@ -83,3 +84,25 @@ def test_an_empty_view_of_the_map_is_rejected(scene):
     result = track(scene, view, away, None, TrackingConfig(warp_loss=False))
     assert not result.accepted and result.reason == "map does not cover the view"
     np.testing.assert_array_equal(result.T_world_cam, away)
+
+
+def test_keypoints_whose_rendered_depth_disagrees_with_stereo_are_masked(scene):
+    from onboard.splat.render import render
+    from onboard.tracking.gs_tracker import warp_terms
+
+    view = rendered_view(scene, TRUE)
+    with torch.no_grad():
+        out = render(scene, CAMERA, TRUE)
+    covered = (out.silhouette.numpy() > 0.99) & (view.depth.numpy() > 0)
+    v, u = np.nonzero(covered)
+    pick = np.random.default_rng(2).choice(len(u), 40, replace=False)
+    keypoints = np.stack([u[pick], v[pick]], axis=1).astype(np.float64)  # pixel_scale 1: full = render resolution
+    stereo = (out.depth / out.silhouette.clamp_min(1e-6)).numpy().copy()
+    stereo[v[pick[:10]], u[pick[:10]]] *= 1.3  # ten keypoints on a depth the map renders 30 % off
+    desc = np.zeros((40, 8), np.float32)
+    args = (out, TRUE, keypoints, desc, keypoints, None, CAMERA, 1.0)
+    kept = warp_terms(*args, TrackingConfig(warp_depth_agreement=0.1), stereo_depth_prev=stereo)
+    assert len(kept) == 30
+    np.testing.assert_allclose(kept.uv_match.numpy(), keypoints[10:], atol=1e-4)
+    assert len(warp_terms(*args, TrackingConfig(warp_depth_agreement=0.0), stereo_depth_prev=stereo)) == 40
+    assert len(warp_terms(*args, TrackingConfig())) == 40  # without stereo depth: nothing to compare with

@@ -276,4 +276,5 @@ class GaussianSlam:
         f = prev.record_features
         return warp_terms(out, prev.T_world_cam, f.keypoints[m.index0], f.descriptors[m.index0],
                           record.features.keypoints[m.index1], record.features.descriptor_map, view.camera,
-                          view.camera.width / self.intrinsics.width, self.cfg.tracking, self.mapper.gaussians.means.dtype)
+                          view.camera.width / self.intrinsics.width, self.cfg.tracking, self.mapper.gaussians.means.dtype,
+                          prev.view.depth.numpy())

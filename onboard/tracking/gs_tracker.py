@@ -8,7 +8,8 @@ Adam on a (6,) tangent perturbation of the starting pose (the renderer's ``pose_
 - ``L_warp = L_FP + gamma * L_FM`` over the LightGlue matches to the previous mapping keyframe: its keypoints lifted
   with the map's rendered depth at its pose, projected into the current pose; L_FP the mean pixel distance (render
   scale) to their matches, L_FM the mean L1 difference of the current keyframe's descriptor map at the projected
-  point and the previous keypoint's descriptor; keypoints farther than ``max_keypoint_depth_m`` masked out;
+  point and the previous keypoint's descriptor; keypoints farther than ``max_keypoint_depth_m``, or whose rendered
+  depth disagrees with the previous keyframe's stereo depth by more than ``warp_depth_agreement``, masked out;
 - ``L = L_render + alpha * L_warp``.
 
 Up to ``iterations`` steps, stopped early after ``patience`` steps without a 0.1 % lower loss; the lowest-loss pose is
@@ -75,18 +76,23 @@ class TrackingResult:
 def warp_terms(rendered_prev: RenderOutput, T_world_prev: np.ndarray, keypoints_prev: np.ndarray,
                desc_prev: np.ndarray, keypoints_cur: np.ndarray, descriptor_map: Optional[DescriptorMap],
                camera: PinholeIntrinsics, pixel_scale: float, cfg: TrackingConfig,
-               dtype: torch.dtype = torch.float32) -> Optional[WarpTerms]:
+               dtype: torch.dtype = torch.float32, stereo_depth_prev: Optional[np.ndarray] = None
+               ) -> Optional[WarpTerms]:
     """The warp terms of M matched keypoints: keypoints_prev (M, 2) full-resolution pixels of the previous view, lifted
     with its rendered depth (``rendered_prev``, at ``camera`` = render scale, from ``T_world_prev``), desc_prev (M, D)
     their descriptors, keypoints_cur (M, 2) their matches in the current view (full resolution); matches under the
-    silhouette threshold, without rendered depth or farther than ``max_keypoint_depth_m`` are dropped (None: none
-    left)."""
+    silhouette threshold, without rendered depth, farther than ``max_keypoint_depth_m`` or, where
+    ``stereo_depth_prev`` (h, w) of the previous view (render scale, 0: invalid) is valid, off it by more than
+    ``warp_depth_agreement`` of it are dropped (None: none left)."""
     uv_prev = (np.asarray(keypoints_prev, np.float64) + 0.5) * pixel_scale - 0.5
     u = np.clip(np.rint(uv_prev[:, 0]).astype(int), 0, camera.width - 1)
     v = np.clip(np.rint(uv_prev[:, 1]).astype(int), 0, camera.height - 1)
     sil = rendered_prev.silhouette.detach().numpy()[v, u]
     depth = rendered_prev.depth.detach().numpy()[v, u] / np.maximum(sil, 1e-6)
     keep = (sil > cfg.silhouette_threshold) & (depth > 0) & (depth < cfg.max_keypoint_depth_m)
+    if stereo_depth_prev is not None and cfg.warp_depth_agreement > 0:
+        stereo = np.asarray(stereo_depth_prev)[v, u]
+        keep &= (stereo <= 0) | (np.abs(depth - stereo) <= cfg.warp_depth_agreement * stereo)
     if not keep.any():
         return None
     points = transform_points(T_world_prev, camera.unproject(uv_prev[keep], depth[keep]))
