@@ -8,7 +8,8 @@ import torch
 from onboard.config import TrackingConfig
 from onboard.frontend.features import DescriptorMap
 from onboard.geometry.se3 import inverse, rotation_angle_deg, transform_points
-from onboard.tracking.gs_tracker import WarpTerms, track
+from onboard.splat.render import render
+from onboard.tracking.gs_tracker import WarpTerms, track, warp_terms
 
 from .gs_scene import CAMERA, pose, rendered_view, textured_scene
 
@@ -87,9 +88,6 @@ def test_an_empty_view_of_the_map_is_rejected(scene):
 
 
 def test_keypoints_whose_rendered_depth_disagrees_with_stereo_are_masked(scene):
-    from onboard.splat.render import render
-    from onboard.tracking.gs_tracker import warp_terms
-
     view = rendered_view(scene, TRUE)
     with torch.no_grad():
         out = render(scene, CAMERA, TRUE)

@@ -12,8 +12,8 @@ Prints: ATE RMSE (SE(3)-aligned) of the mapping keyframes (odometry vs GS-tracke
 MAVLink stream, with and without the correction); the ablation; PSNR / SSIM of held-out frames (every 7th frame but every
 35th, not keyframes, at most 30: posed by the corrected odometry, then tracked against the final map with the color
 loss; masked by silhouette > 0.99); the error of each step between consecutive mapping keyframes (RPE, odometry vs
-GS-tracked) and how far tracking moved the poses from their prior; CPU time per mapping keyframe and Gaussians. The map is one submap here
-(``submap.length_m`` 10^6): the held-out frames are rendered against the whole flight's map.
+GS-tracked) and how far tracking moved the poses from their prior; CPU time per mapping keyframe and Gaussians. The
+map is one submap here (``submap.length_m`` 10^6): the held-out frames are rendered against the whole flight's map.
 Writes runs/bench_slam/<flight>/: gaussians.ply, keyframes.tum, renders (render | real) and summary.json.
 
     python -m tools.bench.slam [--frames N] [--ablation-frames N] [--flights urban indoor]
@@ -35,6 +35,7 @@ from onboard.config import Config, load_config
 from onboard.frontend.features import Features
 from onboard.frontend.keyframe_record import KeyframeRecord
 from onboard.frontend.odometry import StereoOdometry
+from onboard.geometry.se3 import inverse
 from onboard.io.trajectory_files import write_tum
 from onboard.mapping.view import MappingView
 from onboard.pipeline import PoseCorrection
@@ -80,7 +81,7 @@ def _rpe_step(stamps, poses, gt) -> dict:
 
 def _correction_sizes(outcomes) -> dict:
     """Median / 90th percentile / largest distance (m) of the tracked poses from their start (the prior)."""
-    d = [float(np.linalg.norm((np.linalg.inv(o.T_prior) @ o.T_world_cam)[:3, 3])) for o in outcomes if o.tracked]
+    d = [float(np.linalg.norm((inverse(o.T_prior) @ o.T_world_cam)[:3, 3])) for o in outcomes if o.tracked]
     if not d:
         return {"median": float("nan"), "p90": float("nan"), "max": float("nan")}
     return {"median": float(np.median(d)), "p90": float(np.percentile(d, 90)), "max": float(max(d))}
