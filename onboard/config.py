@@ -357,6 +357,12 @@ class RefineConfig(_Section):
     densify_max_factor: float = Field(default=3.0, ge=1, description="at most this many times the Gaussians the "
                                       "submap started with (time per step grows with them)")
     prune_opacity: float = Field(default=0.005, gt=0, lt=1)
+    far_field: bool = Field(default=True, description="before refinement, seed spheres far out on the rays of each "
+                            "keyframe's pixels the map leaves uncovered (sky, beyond the seeding's depth limit; "
+                            "offboard/refine/far_field.py)")
+    far_field_distance_m: float = Field(default=10000.0, gt=0, description="their distance from the camera")
+    far_field_stride: int = Field(default=8, ge=1, description="one per cell of this many pixels (at the refinement's "
+                                  "scale)")
     holdout_stride: int = Field(default=5, ge=1, description="evaluation: every Nth input frame that is not a keyframe "
                                 "is a held-out view")
     holdout_per_submap: int = Field(default=8, ge=1, description="evaluation: held-out views per submap at most")

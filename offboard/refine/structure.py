@@ -7,7 +7,8 @@ against the submap's keyframe images, poses frozen, one random keyframe per step
 (the scale term after ``refine.scale_warmup`` steps; scales in meters). Culling as the original 3DGS: Gaussians under
 ``refine.prune_opacity`` are removed every ``refine.prune_every`` steps; densification (``refine.densify``) clones and
 splits as the original 3DGS (:mod:`offboard.refine.densification`), up to ``refine.densify_max_factor`` times the
-Gaussians the submap came with.
+Gaussians the submap came with. Before the first step, far-field spheres cover what the onboard seeding left
+uncovered in each keyframe (``refine.far_field``, :mod:`offboard.refine.far_field`); the scale term leaves them out.
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ from onboard.splat.render import render
 from onboard.submap.format import Submap, decode_image
 
 from .densification import GradientStats, densify, scene_extent
+from .far_field import far_field_gaussians, near_field
 
 
 @dataclass
@@ -44,11 +46,12 @@ class TrainingView:
 
 @dataclass
 class RefineStats:
-    """What refinement did to one submap: Gaussians before / after, added by densification, steps, the mean loss of
-    the first and the last 50 steps, seconds of optimisation, keyframe images fitted."""
+    """What refinement did to one submap: Gaussians before / after, added in the far field and by densification,
+    steps, the mean loss of the first and the last 50 steps, seconds of optimisation, keyframe images fitted."""
 
     gaussians_before: int
     gaussians_after: int
+    far_field: int
     densified: int
     iterations: int
     loss_first: float
@@ -94,11 +97,16 @@ def to_ellipsoids(gaussians: GaussianMap) -> GaussianMap:
 
 
 def refinement_loss(color: torch.Tensor, image: torch.Tensor, gaussians: GaussianMap, cfg: RefineConfig,
-                    step: int) -> torch.Tensor:
-    """The module docstring's loss of one rendered ``color`` (h, w, 3) against ``image`` at step ``step``."""
+                    step: int, regularised: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """The module docstring's loss of one rendered ``color`` (h, w, 3) against ``image`` at step ``step``; the scale
+    term over the ``regularised`` Gaussians ((N,) bool; default all)."""
     loss = (1 - cfg.ssim_weight) * (color - image).abs().mean() + cfg.ssim_weight * (1 - ssim(color, image))
     if cfg.scale_weight > 0 and step >= cfg.scale_warmup and not gaussians.isotropic and len(gaussians):
-        loss = loss + cfg.scale_weight * gaussians.log_scales.exp().min(dim=1).values.mean()
+        smallest = gaussians.log_scales.exp().min(dim=1).values
+        if regularised is not None:
+            smallest = smallest[regularised]
+        if len(smallest):
+            loss = loss + cfg.scale_weight * smallest.mean()
     return loss
 
 
@@ -111,6 +119,10 @@ def refine_gaussians(gaussians: GaussianMap, views: list[TrainingView], cfg: Ref
         raise ValueError("refinement needs at least one keyframe image")
     g = to_ellipsoids(gaussians) if cfg.anisotropic else gaussians.select(torch.ones(len(gaussians), dtype=torch.bool))
     before = len(g)
+    far = far_field_gaussians(g, views, cfg) if cfg.far_field else None
+    if far is not None:
+        g.add(far)
+    centres = torch.as_tensor(np.stack([v.T_world_cam[:3, 3] for v in views]))
     lr = {"means": cfg.lr_means, "log_scales": cfg.lr_scales, "colors": cfg.lr_colors,
           "logit_opacities": cfg.lr_opacity, "quats": 0.0 if g.isotropic else cfg.lr_quats}
     optimizer = g.optimizer(lr)
@@ -126,7 +138,8 @@ def refine_gaussians(gaussians: GaussianMap, views: list[TrainingView], cfg: Ref
     for step in range(cfg.iterations):
         view = views[int(rng.integers(len(views)))]
         out = render(g, view.camera, view.T_world_cam, backend=backend)
-        loss = refinement_loss(out.color, view.image, g, cfg, step)
+        regularised = near_field(g, centres, cfg) if cfg.far_field else None
+        loss = refinement_loss(out.color, view.image, g, cfg, step, regularised)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         sanitize_gradients(g)
@@ -150,6 +163,6 @@ def refine_gaussians(gaussians: GaussianMap, views: list[TrainingView], cfg: Ref
             drop_non_finite(g, torch.zeros(len(g)), optimizer)
         if progress is not None and (step + 1) % 100 == 0:
             progress(step + 1, float(np.mean(losses[-100:])))
-    result = RefineStats(before, len(g), added, cfg.iterations, float(np.mean(losses[:50])), float(np.mean(losses[-50:])),
-                        time.perf_counter() - t0, len(views))
+    result = RefineStats(before, len(g), 0 if far is None else len(far), added, cfg.iterations,
+                         float(np.mean(losses[:50])), float(np.mean(losses[-50:])), time.perf_counter() - t0, len(views))
     return g.select(torch.ones(len(g), dtype=torch.bool)), result
