@@ -31,10 +31,9 @@ def far_field_gaussians(gaussians: GaussianMap, views: list, cfg: RefineConfig) 
     a submap mapped by ``gaussians``, as a map of the same layout (isotropic or not); may be empty."""
     stride, distance = cfg.far_field_stride, cfg.far_field_distance_m
     seeded = gaussians.select(torch.zeros(len(gaussians), dtype=torch.bool))
+    both = gaussians.select(torch.ones(len(gaussians), dtype=torch.bool))  # the map and the far field so far
     for view in views:
         cam = view.camera
-        both = gaussians.select(torch.ones(len(gaussians), dtype=torch.bool))
-        both.add(seeded)
         with torch.no_grad():
             silhouette = render(both, cam, view.T_world_cam).silhouette.numpy()
         v, u = np.mgrid[stride // 2:cam.height:stride, stride // 2:cam.width:stride]
@@ -51,6 +50,7 @@ def far_field_gaussians(gaussians: GaussianMap, views: list, cfg: RefineConfig) 
                                  keyframe_ids=np.full(len(points), view.keyframe_id), isotropic=gaussians.isotropic,
                                  dtype=gaussians.means.dtype)
         seeded.add(new)
+        both.add(new)
     return seeded
 
 

@@ -138,7 +138,8 @@ def refine_gaussians(gaussians: GaussianMap, views: list[TrainingView], cfg: Ref
     for step in range(cfg.iterations):
         view = views[int(rng.integers(len(views)))]
         out = render(g, view.camera, view.T_world_cam, backend=backend)
-        regularised = near_field(g, centres, cfg) if cfg.far_field else None
+        scale_term = cfg.far_field and cfg.scale_weight > 0 and step >= cfg.scale_warmup and not g.isotropic
+        regularised = near_field(g, centres, cfg) if scale_term else None
         loss = refinement_loss(out.color, view.image, g, cfg, step, regularised)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
