@@ -12,11 +12,13 @@ Prints: ATE RMSE (SE(3)-aligned) of the mapping keyframes (odometry vs GS-tracke
 MAVLink stream, with and without the correction); the ablation; PSNR / SSIM of held-out frames (every 7th frame but every
 35th, not keyframes, at most 30: posed by the corrected odometry, then tracked against the final map with the color
 loss; masked by silhouette > 0.99); the error of each step between consecutive mapping keyframes (RPE, odometry vs
-GS-tracked) and how far tracking moved the poses from their prior; CPU time per mapping keyframe and Gaussians. The
-map is one submap here (``submap.length_m`` 10^6): the held-out frames are rendered against the whole flight's map.
+GS-tracked) and how far tracking moved the poses from their prior; CPU time per mapping keyframe and Gaussians. By
+default the map is one submap (``submap.length_m`` 10^6): the held-out frames are rendered against the whole flight's
+map. With ``--submaps`` the flight's configured submaps are kept, as onboard (tracking and mapping on the active
+submap only), and each held-out frame is rendered against the submap it was flown in.
 Writes runs/bench_slam/<flight>/: gaussians.ply, keyframes.tum, renders (render | real) and summary.json.
 
-    python -m tools.bench.slam [--frames N] [--ablation-frames N] [--flights urban indoor]
+    python -m tools.bench.slam [--frames N] [--ablation-frames N] [--flights urban indoor] [--submaps]
 """
 from __future__ import annotations
 
@@ -41,7 +43,9 @@ from onboard.mapping.view import MappingView
 from onboard.pipeline import PoseCorrection
 from onboard.slam.live import InlineMapping
 from onboard.slam.selection import MappingKeyframeSelector
+from onboard.splat.gaussians import GaussianMap
 from onboard.splat.ply import save_ply
+from onboard.splat.render import render
 from onboard.tracking.gs_tracker import track
 from tools.sim.simulator import StereoSimulator
 
@@ -87,14 +91,16 @@ def _correction_sizes(outcomes) -> dict:
     return {"median": float(np.median(d)), "p90": float(np.percentile(d, 90)), "max": float(max(d))}
 
 
-def run_flight(name: str, config: str, frames: int, ablation_frames: int, out: Path, extra: list[str]) -> dict:
+def run_flight(name: str, config: str, frames: int, ablation_frames: int, out: Path, extra: list[str],
+               submaps: bool = False) -> dict:
     base = [f"sim.trajectory.num_frames={frames}", "odometry.async_keyframes=false", "gs.live=false",
-            "submap.length_m=1e6", *extra]
+            *([] if submaps else ["submap.length_m=1e6"]), *extra]
     cfg = load_config(REPO / "configs" / config, base)
     sim = StereoSimulator(cfg)
     selector = MappingKeyframeSelector(cfg.gs.keyframe_translation_m, cfg.gs.keyframe_rotation_deg)
     variants: list[Variant] = []
-    held_out: list[tuple[KeyframeRecord, np.ndarray]] = []
+    held_out: list[tuple[KeyframeRecord, np.ndarray, int]] = []  # (frame, corrected pose, its submap's id)
+    closed: dict[int, GaussianMap] = {}  # the full run's closed submaps by id
 
     def on_keyframe(record: KeyframeRecord) -> None:
         if selector.select(record.T_world_cam, record.reset_counter):
@@ -115,6 +121,7 @@ def run_flight(name: str, config: str, frames: int, ablation_frames: int, out: P
                 variants.append(Variant(vname, vcfg, InlineMapping(vcfg, frame.calibration,
                                                                    odometry.matcher if vcfg.tracking.warp_loss else None),
                                         PoseCorrection(vcfg.gs.max_correction_m), until))
+            variants[0].mapping.slam.on_submap = lambda m: closed.__setitem__(m.submap_id, m.gaussians)
         r = odometry.process(frame)
         gt_stamps.append(frame.stamp_ns)
         gt_poses.append(frame.T_world_cam)
@@ -122,24 +129,24 @@ def run_flight(name: str, config: str, frames: int, ablation_frames: int, out: P
             odo_frames.append((r.stamp_ns, r.T_world_cam))
         if r.posed and not r.is_keyframe and i % HELD_OUT_EVERY == 0 and i % (HELD_OUT_EVERY * 5) and \
                 len(held_out) < HELD_OUT_MAX:
-            held_out.append((frame, variants[0].correction))
+            held_out.append((frame, variants[0].correction, -1))
         for v in variants:
             for outcome in v.mapping.take_outcomes():
                 v.correction.apply(outcome, r.T_world_cam)
             if r.posed and frame.index < v.until_frame:
                 v.frames.append((r.stamp_ns, v.correction(r.T_world_cam)))
         if held_out and held_out[-1][0] is frame:  # posed with the correction of this frame's time
-            held_out[-1] = (frame, variants[0].correction(r.T_world_cam))
+            held_out[-1] = (frame, variants[0].correction(r.T_world_cam), variants[0].mapping.slam.submap.submap_id)
         if i % 50 == 0:
             m = variants[0].mapping.status()
             print(f"  {name}: frame {i}/{len(sim)}, mapping keyframes {m['processed']}, Gaussians {m['gaussians']}",
                   flush=True)
     odometry.close()
     gt = (np.array(gt_stamps), np.stack(gt_poses))
-    return summarise(name, variants, odo_frames, held_out, gt, out, ablation_frames)
+    return summarise(name, variants, odo_frames, held_out, closed, gt, out, ablation_frames)
 
 
-def summarise(name, variants, odo_frames, held_out, gt, out: Path, ablation_frames: int) -> dict:
+def summarise(name, variants, odo_frames, held_out, closed, gt, out: Path, ablation_frames: int) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     full = variants[0]
     outcomes = full.mapping.slam.outcomes
@@ -168,27 +175,30 @@ def summarise(name, variants, odo_frames, held_out, gt, out: Path, ablation_fram
     s["seeded_per_keyframe"] = float(np.mean([o.seeded for o in outcomes]))
     s["gaussians_final"] = outcomes[-1].gaussians
     s["gaussians_over_time"] = full.mapping.slam.gaussian_counts
-    s.update(held_out_quality(full, held_out, out))
+    s["submaps"] = len(closed) + 1
+    s.update(held_out_quality(full, held_out, closed, out))
     save_ply(full.mapping.slam.mapper.gaussians, out / "gaussians.ply")
     write_tum(out / "keyframes.tum", np.array(kf_stamps, np.int64), np.stack([o.T_world_cam for o in outcomes]))
     (out / "summary.json").write_text(json.dumps(s, indent=2) + "\n")
     return s
 
 
-def held_out_quality(full: Variant, held_out, out: Path) -> dict:
-    """PSNR / SSIM of held-out frames against the final map (masked by silhouette), renders beside the real images."""
+def held_out_quality(full: Variant, held_out, closed: dict[int, GaussianMap], out: Path) -> dict:
+    """PSNR / SSIM of held-out frames against the submap each was flown in (``closed`` by id, else the active one),
+    masked by silhouette; renders beside the real images."""
     slam = full.mapping.slam
     cfg = full.cfg
     track_cfg = cfg.tracking.model_copy(update={"warp_loss": False})
     psnrs, ssims = [], []
     (out / "renders").mkdir(parents=True, exist_ok=True)
-    for i, (frame, T) in enumerate(held_out):
+    for i, (frame, T, submap_id) in enumerate(held_out):
+        gaussians = closed.get(submap_id, slam.mapper.gaussians)
         record = KeyframeRecord(frame.index, frame.stamp_ns, 0, T, np.asarray(frame.left, np.uint8),
                                 np.zeros(frame.left.shape[:2], np.float32), Features(*_NO_KEYPOINTS), np.zeros((0, 3)))
         view = MappingView.from_record(record, slam.intrinsics, cfg.gs.render_scale, cfg.mapping.seed_max_depth_m)
-        T_tracked = track(slam.mapper.gaussians, view, T, None, track_cfg).T_world_cam
+        T_tracked = track(gaussians, view, T, None, track_cfg).T_world_cam
         with torch.no_grad():
-            r = slam.mapper.render(view, T_tracked)
+            r = render(gaussians, view.camera, T_tracked, backend=slam.mapper.backend)
         mask = r.silhouette.numpy() > cfg.tracking.silhouette_threshold
         if mask.sum() < 100:
             continue
@@ -208,6 +218,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--frames", type=int, help="cap the number of frames of each flight")
     p.add_argument("--ablation-frames", type=int, help="frames of each flight the ablation runs over")
     p.add_argument("--flights", nargs="+", default=list(FLIGHTS), choices=list(FLIGHTS))
+    p.add_argument("--submaps", action="store_true", help="keep the configured submaps (default: one map)")
     p.add_argument("overrides", nargs="*", help="config overrides for every run (key=value)")
     a = p.parse_args(argv)
     cv2.setNumThreads(2)
@@ -216,7 +227,7 @@ def main(argv: list[str] | None = None) -> None:
         config, frames, ablation = FLIGHTS[name]
         n = min(frames, a.frames or frames)
         s = run_flight(name, config, n, min(n, a.ablation_frames or ablation), REPO / "runs" / "bench_slam" / name,
-                       a.overrides)
+                       a.overrides, a.submaps)
         rows.append(s)
         print(json.dumps({k: v for k, v in s.items() if k != "gaussians_over_time"}), flush=True)
     print("\n| flight | frames | mapping keyframes (tracked / rejected) | keyframe ATE: odometry -> GS | change | "
@@ -225,7 +236,7 @@ def main(argv: list[str] | None = None) -> None:
     for s in rows:
         change = 100 * (s["ate_keyframes_gs_m"] / s["ate_keyframes_odometry_m"] - 1)
         q = "n/a" if s["psnr_db"] is None else f"{s['psnr_db']:.1f} dB / {s['ssim']:.3f} ({s['held_out_frames']})"
-        print(f"| {s['flight']} | {s['frames']} | {s['mapping_keyframes']} ({s['tracked']} / {s['rejected']}) | "
+        print(f"| {s['flight']} | {s['frames']} ({s['submaps']} submaps) | {s['mapping_keyframes']} ({s['tracked']} / {s['rejected']}) | "
               f"{s['ate_keyframes_odometry_m']:.3f} -> {s['ate_keyframes_gs_m']:.3f} m | {change:+.0f} % | "
               f"{s['ate_frames_odometry_m']:.3f} -> {s['ate_frames_corrected_m']:.3f} m | {q} |")
     print("\n| flight (first frames) | prior only | + render | + warp | + both |")
