@@ -10,13 +10,14 @@ SLAMs side by side over the first ``--ablation-frames`` of each flight (default:
 
 Prints: ATE RMSE (SE(3)-aligned) of the mapping keyframes (odometry vs GS-tracked) and of every frame's pose (the
 MAVLink stream, with and without the correction); the ablation; PSNR / SSIM of held-out frames (every 7th frame but every
-35th, not keyframes, at most 30: posed by the corrected odometry, then tracked against the final map with the color
+35th, not keyframes, at most 30: posed by the corrected odometry, then tracked against its map (below) with the color
 loss; masked by silhouette > 0.99); the error of each step between consecutive mapping keyframes (RPE, odometry vs
 GS-tracked) and how far tracking moved the poses from their prior; CPU time per mapping keyframe and Gaussians. By
 default the map is one submap (``submap.length_m`` 10^6): the held-out frames are rendered against the whole flight's
 map. With ``--submaps`` the flight's configured submaps are kept, as onboard (tracking and mapping on the active
 submap only), and each held-out frame is rendered against the submap it was flown in.
-Writes runs/bench_slam/<flight>/: gaussians.ply, keyframes.tum, renders (render | real) and summary.json.
+Writes runs/bench_slam/<flight>/: gaussians.ply (with --submaps: the last submap's), keyframes.tum, renders (render |
+real) and summary.json.
 
     python -m tools.bench.slam [--frames N] [--ablation-frames N] [--flights urban indoor] [--submaps]
 """
@@ -236,7 +237,8 @@ def main(argv: list[str] | None = None) -> None:
     for s in rows:
         change = 100 * (s["ate_keyframes_gs_m"] / s["ate_keyframes_odometry_m"] - 1)
         q = "n/a" if s["psnr_db"] is None else f"{s['psnr_db']:.1f} dB / {s['ssim']:.3f} ({s['held_out_frames']})"
-        print(f"| {s['flight']} | {s['frames']} ({s['submaps']} submaps) | {s['mapping_keyframes']} ({s['tracked']} / {s['rejected']}) | "
+        print(f"| {s['flight']} | {s['frames']} ({s['submaps']} submaps) | {s['mapping_keyframes']} "
+              f"({s['tracked']} / {s['rejected']}) | "
               f"{s['ate_keyframes_odometry_m']:.3f} -> {s['ate_keyframes_gs_m']:.3f} m | {change:+.0f} % | "
               f"{s['ate_frames_odometry_m']:.3f} -> {s['ate_frames_corrected_m']:.3f} m | {q} |")
     print("\n| flight (first frames) | prior only | + render | + warp | + both |")
