@@ -1,11 +1,14 @@
 """offboard/refine/structure.py: spheres become ellipsoids without changing the image, refinement raises the held-out
-PSNR of a small simulated submap, and the scale regularisation shrinks the smallest axis."""
+PSNR of a small simulated submap, the scale regularisation shrinks the smallest axis, and the path cap keeps every
+Gaussian smaller than its distance from the flown path allows."""
 import numpy as np
 import pytest
 import torch
 
 from offboard.evaluation.image_metrics import psnr
-from offboard.refine.structure import refine_gaussians, resize_rgb, to_ellipsoids, training_views
+from offboard.refine.structure import (cap_scales, distance_to_path, refine_gaussians, resize_rgb, to_ellipsoids,
+                                      training_views)
+from onboard.splat.gaussians import GaussianMap
 from onboard.config import RefineConfig
 from onboard.splat.render import render
 
@@ -72,3 +75,30 @@ def test_spheres_stay_spheres_when_asked_and_an_empty_view_list_is_refused(small
     assert refined.isotropic
     with pytest.raises(ValueError, match="at least one keyframe image"):
         refine_gaussians(small["submap"].gaussians, [], RefineConfig(iterations=5))
+
+
+def test_distance_to_the_path_is_to_its_nearest_segment():
+    path = torch.tensor([[0.0, 0.0, 0.0], [4.0, 0.0, 0.0], [4.0, 4.0, 0.0]], dtype=torch.float64)
+    points = torch.tensor([[2.0, 1.5, 0.0],    # beside the first segment
+                           [5.0, 2.0, 0.0],    # beside the second
+                           [-3.0, 0.0, 4.0],   # beyond the first vertex: to it
+                           [2.0, 0.0, 0.0]], dtype=torch.float64)  # on the path
+    np.testing.assert_allclose(distance_to_path(points, path).numpy(), [1.5, 1.0, 5.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(distance_to_path(points, path[:1]).numpy(), [2.5, np.hypot(5, 2), 5.0, 2.0], atol=1e-12)
+
+
+def test_cap_scales_clamps_only_what_is_too_large_for_its_distance():
+    means = np.array([[0.0, 1.0, 0.0], [0.0, 4.0, 0.0]])
+    g = GaussianMap.create(means, np.array([2.0, 0.5]), np.full((2, 3), 0.5), np.full(2, 0.5), isotropic=False,
+                           dtype=torch.float64)
+    cap_scales(g, torch.tensor([[-5.0, 0.0, 0.0], [5.0, 0.0, 0.0]], dtype=torch.float64), ratio=0.5)
+    np.testing.assert_allclose(g.scales.detach().numpy(), [[0.5] * 3, [0.5] * 3], atol=1e-12)  # 2 m at 1 m: 0.5 m
+
+
+def test_refinement_with_the_path_cap_keeps_every_gaussian_under_it(small):
+    views = training_views(small["submap"], small["cfg"].rig.calibration.intrinsics, 1.0)
+    cfg = RefineConfig(iterations=60, max_scale_path_ratio=0.1, far_field=False)
+    refined, _ = refine_gaussians(small["submap"].gaussians, views, cfg, seed=0)
+    path = torch.as_tensor(np.stack([v.T_world_cam[:3, 3] for v in views]), dtype=refined.means.dtype)
+    d = distance_to_path(refined.means.detach(), path)
+    assert (refined.scales.detach().max(dim=1).values <= 0.1 * d * (1 + 1e-5)).all()

@@ -9,6 +9,12 @@ against the submap's keyframe images, poses frozen, one random keyframe per step
 splits as the original 3DGS (:mod:`offboard.refine.densification`), up to ``refine.densify_max_factor`` times the
 Gaussians the submap came with. Before the first step, far-field spheres cover what the onboard seeding left
 uncovered in each keyframe (``refine.far_field``, :mod:`offboard.refine.far_field`); the scale term leaves them out.
+
+After every step each Gaussian's scales are capped at ``refine.max_scale_path_ratio`` times its distance from the
+path the keyframes were flown along (the polyline through their centres). Fitted to views a few meters apart, a
+Gaussian near the path (the road under the camera, say) can grow large at no cost in any keyframe that sees it, yet
+fill the view of a camera between two keyframes: on the urban benchmark flight such views rendered as one grey blob
+(10-12 dB). The cap bounds how large a Gaussian can look from anywhere on the path.
 """
 
 from __future__ import annotations
@@ -110,6 +116,25 @@ def refinement_loss(color: torch.Tensor, image: torch.Tensor, gaussians: Gaussia
     return loss
 
 
+def distance_to_path(points: torch.Tensor, path: torch.Tensor) -> torch.Tensor:
+    """(N,) distance of each of ``points`` (N, 3) to the polyline through ``path`` (K, 3) (one point: to it)."""
+    if len(path) == 1:
+        return (points - path[0]).norm(dim=1)
+    a, b = path[:-1], path[1:]
+    ab = b - a
+    t = ((points[:, None, :] - a[None]) * ab[None]).sum(-1) / (ab * ab).sum(-1).clamp_min(1e-12)[None]
+    closest = a[None] + t.clamp(0, 1)[..., None] * ab[None]
+    return (points[:, None, :] - closest).norm(dim=-1).min(dim=1).values
+
+
+def cap_scales(gaussians: GaussianMap, path: torch.Tensor, ratio: float) -> None:
+    """Clamp every Gaussian's scales to ``ratio`` times its distance from the polyline ``path`` (K, 3), in place."""
+    with torch.no_grad():
+        d = distance_to_path(gaussians.means.detach(), path.to(gaussians.means.dtype))
+        cap = torch.log((ratio * d).clamp_min(1e-6))
+        gaussians.log_scales.copy_(torch.minimum(gaussians.log_scales, cap[:, None]))
+
+
 def refine_gaussians(gaussians: GaussianMap, views: list[TrainingView], cfg: RefineConfig, seed: int = 0,
                      backend: str = "auto", progress: Optional[Callable[[int, float], None]] = None
                      ) -> tuple[GaussianMap, RefineStats]:
@@ -122,7 +147,7 @@ def refine_gaussians(gaussians: GaussianMap, views: list[TrainingView], cfg: Ref
     far = far_field_gaussians(g, views, cfg) if cfg.far_field else None
     if far is not None:
         g.add(far)
-    centres = torch.as_tensor(np.stack([v.T_world_cam[:3, 3] for v in views]))
+    centres = torch.as_tensor(np.stack([v.T_world_cam[:3, 3] for v in sorted(views, key=lambda v: v.keyframe_id)]))
     lr = {"means": cfg.lr_means, "log_scales": cfg.lr_scales, "colors": cfg.lr_colors,
           "logit_opacities": cfg.lr_opacity, "quats": 0.0 if g.isotropic else cfg.lr_quats}
     optimizer = g.optimizer(lr)
@@ -152,6 +177,8 @@ def refine_gaussians(gaussians: GaussianMap, views: list[TrainingView], cfg: Ref
         losses.append(float(loss.detach()))
         with torch.no_grad():
             g.colors.clamp_(0.0, 1.0)
+        if cfg.max_scale_path_ratio > 0:
+            cap_scales(g, centres, cfg.max_scale_path_ratio)
         if cfg.densify and cfg.densify_from <= step + 1 < densify_until and (step + 1) % cfg.densify_every == 0:
             cloned, split = densify(g, optimizer, stats, cfg.densify_grad, extent, cfg.percent_dense, cap, generator)
             added += cloned + split
