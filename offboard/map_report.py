@@ -91,8 +91,8 @@ def refinement_markdown(results: list[dict], evaluation: Optional[dict], merged_
     for r in results:
         if r["status"] == "refined":
             lines.append(f"| {r['submap_id']} | refined ({r['views']} keyframe images, {r['iterations']} steps) | "
-                         f"{r['gaussians_before']} (+{r['far_field']} far field) -> {r['gaussians_after']} | "
-                         f"{r['loss_first']:.4f} -> {r['loss_last']:.4f} | {r['seconds']:.1f} |")
+                         f"{r['gaussians_before']} (+{r['keypoint_seeds']} from keypoints, +{r['far_field']} far "
+                         f"field) -> {r['gaussians_after']} | {r['loss_first']:.4f} -> {r['loss_last']:.4f} | {r['seconds']:.1f} |")
         else:
             lines.append(f"| {r['submap_id']} | skipped: {r['reason']} | | | |")
     if evaluation is not None:

@@ -361,6 +361,13 @@ class RefineConfig(_Section):
     densify_max_factor: float = Field(default=3.0, ge=1, description="at most this many times the Gaussians the "
                                       "submap started with (time per step grows with them)")
     prune_opacity: float = Field(default=0.005, gt=0, lt=1)
+    keypoint_seeds: bool = Field(default=True, description="before refinement, seed spheres at each keyframe's "
+                                 "keypoints (stereo depth) where the map leaves it uncovered: the keyframes the "
+                                 "live mapping had no time for seeded nothing (offboard/refine/keypoint_seeds.py)")
+    keypoint_seed_radius_px: float = Field(default=4.0, gt=0, description="their radius: this many pixels' "
+                                           "footprint at their depth (at the refinement's scale)")
+    keypoint_seed_max_depth_m: float = Field(default=30.0, gt=0, description="keypoints farther away seed nothing "
+                                             "(the onboard seeding's limit; the far field covers the rest)")
     far_field: bool = Field(default=True, description="before refinement, seed spheres far out on the rays of each "
                             "keyframe's pixels the map leaves uncovered (sky, beyond the seeding's depth limit; "
                             "offboard/refine/far_field.py)")

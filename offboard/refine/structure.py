@@ -7,8 +7,10 @@ against the submap's keyframe images, poses frozen, one random keyframe per step
 (the scale term after ``refine.scale_warmup`` steps; scales in meters). Culling as the original 3DGS: Gaussians under
 ``refine.prune_opacity`` are removed every ``refine.prune_every`` steps; densification (``refine.densify``) clones and
 splits as the original 3DGS (:mod:`offboard.refine.densification`), up to ``refine.densify_max_factor`` times the
-Gaussians the submap came with. Before the first step, far-field spheres cover what the onboard seeding left
-uncovered in each keyframe (``refine.far_field``, :mod:`offboard.refine.far_field`); the scale term leaves them out.
+Gaussians the submap came with. Before the first step, spheres at the keypoints' stereo points cover what each
+keyframe's render leaves uncovered near it (the keyframes the live mapping had no time for seeded nothing;
+``refine.keypoint_seeds``, :mod:`offboard.refine.keypoint_seeds`), then far-field spheres what is still uncovered
+(``refine.far_field``, :mod:`offboard.refine.far_field`); the scale term leaves the far field out.
 
 After every step each Gaussian's scales are capped at ``refine.max_scale_path_ratio`` times its distance from the
 path the keyframes were flown along (the polyline through their centres). Fitted to views a few meters apart, a
@@ -20,7 +22,7 @@ fill the view of a camera between two keyframes: on the urban benchmark flight s
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Callable, Optional
 
 import cv2
@@ -37,26 +39,30 @@ from onboard.submap.format import Submap, decode_image
 
 from .densification import GradientStats, densify, scene_extent
 from .far_field import far_field_gaussians, near_field
+from .keypoint_seeds import keypoint_gaussians
 
 
 @dataclass
 class TrainingView:
     """A keyframe image as refinement fits it: keyframe_id; camera (render-scale intrinsics); image (h, w, 3) float32
-    in [0, 1]; T_world_cam (4, 4), the optimised pose (OpenCV axes)."""
+    in [0, 1]; T_world_cam (4, 4), the optimised pose (OpenCV axes); points_cam (N, 3) m, its keypoints lifted with
+    stereo depth, camera frame (may be empty)."""
 
     keyframe_id: int
     camera: PinholeIntrinsics
     image: torch.Tensor
     T_world_cam: np.ndarray
+    points_cam: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float32))
 
 
 @dataclass
 class RefineStats:
-    """What refinement did to one submap: Gaussians before / after, added in the far field and by densification,
-    steps, the mean loss of the first and the last 50 steps, seconds of optimisation, keyframe images fitted."""
+    """What refinement did to one submap: Gaussians before / after, added from keypoints, in the far field and by
+    densification, steps, the mean loss of the first and the last 50 steps, seconds of optimisation, keyframe images fitted."""
 
     gaussians_before: int
     gaussians_after: int
+    keypoint_seeds: int
     far_field: int
     densified: int
     iterations: int
@@ -78,7 +84,8 @@ def resize_rgb(image: np.ndarray, camera: PinholeIntrinsics) -> torch.Tensor:
 
 
 def training_views(submap: Submap, intrinsics: PinholeIntrinsics, scale: float) -> list[TrainingView]:
-    """The submap's keyframes that kept an image, at ``scale`` of ``intrinsics``, at the poses of its database."""
+    """The submap's keyframes that kept an image, at ``scale`` of ``intrinsics``, at the poses of its database, with
+    their keypoints' stereo points."""
     camera = intrinsics.scaled(scale)
     db = submap.keyframes
     views = []
@@ -86,7 +93,8 @@ def training_views(submap: Submap, intrinsics: PinholeIntrinsics, scale: float) 
         data = submap.images.get(int(k))
         image = decode_image(data) if data else None
         if image is not None:
-            views.append(TrainingView(int(k), camera, resize_rgb(image, camera), db.T_world_cam[row].copy()))
+            points = db.points_cam[db.offsets[row]:db.offsets[row + 1]]
+            views.append(TrainingView(int(k), camera, resize_rgb(image, camera), db.T_world_cam[row].copy(), points))
     return views
 
 
@@ -144,6 +152,9 @@ def refine_gaussians(gaussians: GaussianMap, views: list[TrainingView], cfg: Ref
         raise ValueError("refinement needs at least one keyframe image")
     g = to_ellipsoids(gaussians) if cfg.anisotropic else gaussians.select(torch.ones(len(gaussians), dtype=torch.bool))
     before = len(g)
+    from_keypoints = keypoint_gaussians(g, views, cfg) if cfg.keypoint_seeds else None
+    if from_keypoints is not None:
+        g.add(from_keypoints)
     far = far_field_gaussians(g, views, cfg) if cfg.far_field else None
     if far is not None:
         g.add(far)
@@ -191,6 +202,7 @@ def refine_gaussians(gaussians: GaussianMap, views: list[TrainingView], cfg: Ref
             drop_non_finite(g, torch.zeros(len(g)), optimizer)
         if progress is not None and (step + 1) % 100 == 0:
             progress(step + 1, float(np.mean(losses[-100:])))
-    result = RefineStats(before, len(g), 0 if far is None else len(far), added, cfg.iterations,
+    result = RefineStats(before, len(g), 0 if from_keypoints is None else len(from_keypoints),
+                         0 if far is None else len(far), added, cfg.iterations,
                          float(np.mean(losses[:50])), float(np.mean(losses[-50:])), time.perf_counter() - t0, len(views))
     return g.select(torch.ones(len(g), dtype=torch.bool)), result
