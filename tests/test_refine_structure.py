@@ -83,7 +83,8 @@ def test_distance_to_the_path_is_to_its_nearest_segment():
                            [5.0, 2.0, 0.0],    # beside the second
                            [-3.0, 0.0, 4.0],   # beyond the first vertex: to it
                            [2.0, 0.0, 0.0]], dtype=torch.float64)  # on the path
-    np.testing.assert_allclose(distance_to_path(points, path).numpy(), [1.5, 1.0, 5.0, 0.0], atol=1e-12)
+    # to a micrometer: the on-path point's squared distance is a sum of products (~1e-8 m left)
+    np.testing.assert_allclose(distance_to_path(points, path).numpy(), [1.5, 1.0, 5.0, 0.0], atol=1e-6)
     np.testing.assert_allclose(distance_to_path(points, path[:1]).numpy(), [2.5, np.hypot(5, 2), 5.0, 2.0], atol=1e-12)
 
 

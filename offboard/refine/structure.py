@@ -125,14 +125,23 @@ def refinement_loss(color: torch.Tensor, image: torch.Tensor, gaussians: Gaussia
 
 
 def distance_to_path(points: torch.Tensor, path: torch.Tensor) -> torch.Tensor:
-    """(N,) distance of each of ``points`` (N, 3) to the polyline through ``path`` (K, 3) (one point: to it)."""
+    """(N,) distance of each of ``points`` (N, 3) to the polyline through ``path`` (K, 3) (one point: to it).
+
+    Per segment a -> b, with t the clamped projection of p onto it: |p - a|^2 - 2 t (p - a).(b - a) + t^2 |b - a|^2,
+    from (N, K) products (in float64, about the path's mean: no (N, K, 3) temporaries; 20k points, 36 keyframes: a
+    few ms)."""
+    dtype = points.dtype
+    centre = path.to(torch.float64).mean(dim=0)
+    p, path = points.to(torch.float64) - centre, path.to(torch.float64) - centre
     if len(path) == 1:
-        return (points - path[0]).norm(dim=1)
-    a, b = path[:-1], path[1:]
-    ab = b - a
-    t = ((points[:, None, :] - a[None]) * ab[None]).sum(-1) / (ab * ab).sum(-1).clamp_min(1e-12)[None]
-    closest = a[None] + t.clamp(0, 1)[..., None] * ab[None]
-    return (points[:, None, :] - closest).norm(dim=-1).min(dim=1).values
+        return (p - path[0]).norm(dim=1).to(dtype)
+    a, ab = path[:-1], path[1:] - path[:-1]
+    ab2 = (ab * ab).sum(dim=1)
+    pa2 = (p * p).sum(dim=1, keepdim=True) - 2 * p @ a.T + (a * a).sum(dim=1)[None]
+    pa_ab = p @ ab.T - (a * ab).sum(dim=1)[None]
+    t = (pa_ab / ab2.clamp_min(1e-12)[None]).clamp(0, 1)
+    d2 = pa2 - 2 * t * pa_ab + t * t * ab2[None]
+    return d2.min(dim=1).values.clamp_min(0).sqrt().to(dtype)
 
 
 def cap_scales(gaussians: GaussianMap, path: torch.Tensor, ratio: float) -> None:
