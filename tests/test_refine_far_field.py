@@ -7,20 +7,11 @@ import torch
 from offboard.refine.far_field import far_field_gaussians, near_field
 from offboard.refine.structure import TrainingView, refinement_loss, to_ellipsoids
 from onboard.config import RefineConfig
-from onboard.geometry.camera import PinholeIntrinsics
 from onboard.geometry.se3 import make_pose
 from onboard.splat.gaussians import GaussianMap
 from onboard.splat.render import render
 
-CAMERA = PinholeIntrinsics(40.0, 40.0, 31.5, 23.5, 64, 48)
-
-
-def _wall_on_the_right() -> GaussianMap:
-    """Gray spheres 2 m ahead covering the right half of the view from the origin (x >= 0)."""
-    ys, xs = np.mgrid[-1.5:1.5:31j, 0.05:1.8:18j]
-    means = np.stack([xs.ravel(), ys.ravel(), np.full(xs.size, 2.0)], 1)
-    return GaussianMap.create(means, np.full(len(means), 0.06), np.full((len(means), 3), 0.5),
-                              np.full(len(means), 0.99), isotropic=True)
+from .uncovered_view import CAMERA, wall_on_the_right
 
 
 def _view(keyframe_id: int, T_world_cam: np.ndarray) -> TrainingView:
@@ -31,7 +22,7 @@ def _view(keyframe_id: int, T_world_cam: np.ndarray) -> TrainingView:
 
 def test_far_field_spheres_cover_what_the_map_leaves_open_and_nothing_else():
     cfg = RefineConfig(far_field_distance_m=1000.0, far_field_stride=4)
-    wall = _wall_on_the_right()
+    wall = wall_on_the_right()
     with torch.no_grad():
         open_before = render(wall, CAMERA, np.eye(4)).silhouette.numpy() < 0.5
     assert 0.3 < open_before.mean() < 0.7
@@ -54,7 +45,7 @@ def test_far_field_spheres_cover_what_the_map_leaves_open_and_nothing_else():
 
 def test_a_keyframe_that_sees_the_same_far_field_adds_nothing_and_the_spheres_follow_the_camera():
     cfg = RefineConfig(far_field_distance_m=1000.0, far_field_stride=4)
-    wall = _wall_on_the_right()
+    wall = wall_on_the_right()
     one = far_field_gaussians(wall, [_view(0, np.eye(4))], cfg)
     two = far_field_gaussians(wall, [_view(0, np.eye(4)), _view(1, np.eye(4))], cfg)
     assert len(two) == len(one) and (two.keyframe_ids == 0).all()
@@ -67,7 +58,7 @@ def test_a_keyframe_that_sees_the_same_far_field_adds_nothing_and_the_spheres_fo
 
 def test_the_scale_term_leaves_the_far_field_out():
     cfg = RefineConfig(far_field_distance_m=1000.0, far_field_stride=4, scale_warmup=0)
-    wall = _wall_on_the_right()
+    wall = wall_on_the_right()
     both = wall.select(torch.ones(len(wall), dtype=torch.bool))
     both.add(far_field_gaussians(wall, [_view(0, np.eye(4))], cfg))
     both = to_ellipsoids(both)

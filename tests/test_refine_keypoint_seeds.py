@@ -7,20 +7,10 @@ import torch
 from offboard.refine.keypoint_seeds import keypoint_gaussians
 from offboard.refine.structure import TrainingView
 from onboard.config import RefineConfig
-from onboard.geometry.camera import PinholeIntrinsics
 from onboard.geometry.se3 import make_pose
-from onboard.splat.gaussians import GaussianMap
 from onboard.splat.render import render
 
-CAMERA = PinholeIntrinsics(40.0, 40.0, 31.5, 23.5, 64, 48)
-
-
-def _wall_on_the_right() -> GaussianMap:
-    """Gray spheres 2 m ahead covering the right half of the view from the origin (x >= 0)."""
-    ys, xs = np.mgrid[-1.5:1.5:31j, 0.05:1.8:18j]
-    means = np.stack([xs.ravel(), ys.ravel(), np.full(xs.size, 2.0)], 1)
-    return GaussianMap.create(means, np.full(len(means), 0.06), np.full((len(means), 3), 0.5),
-                              np.full(len(means), 0.99), isotropic=True)
+from .uncovered_view import CAMERA, wall_on_the_right
 
 
 def _keypoints() -> np.ndarray:
@@ -37,7 +27,7 @@ def _view(keyframe_id: int, points_cam: np.ndarray, T_world_cam: np.ndarray = np
 
 def test_keypoints_seed_spheres_only_where_the_map_leaves_the_view_open():
     cfg = RefineConfig(keypoint_seed_radius_px=4.0)
-    wall = _wall_on_the_right()
+    wall = wall_on_the_right()
     points = _keypoints()
     with torch.no_grad():
         open_before = render(wall, CAMERA, np.eye(4)).silhouette.numpy() < 0.5
@@ -55,7 +45,7 @@ def test_keypoints_seed_spheres_only_where_the_map_leaves_the_view_open():
 
 def test_an_empty_map_seeds_every_keypoint_in_view_at_its_world_point():
     pose = make_pose(np.eye(3), np.array([1.0, -2.0, 0.5]))
-    empty = _wall_on_the_right().select(torch.zeros(len(_wall_on_the_right()), dtype=torch.bool))
+    empty = wall_on_the_right().select(torch.zeros(len(wall_on_the_right()), dtype=torch.bool))
     points = _keypoints()
     seeds = keypoint_gaussians(empty, [_view(0, points, pose)], RefineConfig())
     inside = CAMERA.project(points)
@@ -68,7 +58,7 @@ def test_an_empty_map_seeds_every_keypoint_in_view_at_its_world_point():
 
 def test_far_nan_and_already_seeded_points_add_nothing():
     cfg = RefineConfig(keypoint_seed_max_depth_m=30.0)
-    wall = _wall_on_the_right()
+    wall = wall_on_the_right()
     far = _keypoints() * np.array([1.0, 1.0, 12.0])  # 36 m ahead
     nan = np.full((4, 3), np.nan)
     assert len(keypoint_gaussians(wall, [_view(0, far), _view(1, nan), _view(2, np.zeros((0, 3)))], cfg)) == 0
