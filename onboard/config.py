@@ -237,12 +237,26 @@ class GaussianMapConfig(_Section):
                               "when full the oldest is only catalogued into the keyframe database, not "
                               "mapped (counted)")
     live_nice: int = Field(default=10, ge=0, le=19, description="the mapping process's nice value")
-    live_threads: int = Field(default=1, ge=1, description="numba / torch threads of the mapping process")
+    live_threads: int = Field(default=1, ge=1, description="numba / torch / onnxruntime threads of the "
+                              "mapping process")
     live_mapping_iterations: Optional[int] = Field(default=20, gt=0, description="mapping.iterations in the mapping "
                                                    "process (null: mapping.iterations); on a few CPU cores the "
                                                    "paper's 100 cannot keep up with a flight")
     live_tracking_iterations: Optional[int] = Field(default=20, gt=0, description="tracking.iterations there "
                                                     "(null: tracking.iterations)")
+    live_time_budget: bool = Field(default=True, description="the mapping process fits each keyframe's tracking and "
+                                   "mapping into the time until the next mapping keyframe is due (the mean interval "
+                                   "of the last ones, shared among those waiting); live_mapping_iterations / "
+                                   "live_tracking_iterations are then the most per keyframe (false: always that many)")
+    live_budget_share: float = Field(default=0.8, gt=0, le=1, description="share of that interval the budget is (the "
+                                     "rest: matching, seeding, pruning and the hand-over)")
+    live_first_interval_s: float = Field(default=1.0, gt=0, description="the interval assumed until two mapping "
+                                         "keyframes have come")
+    live_tracking_share: float = Field(default=0.4, gt=0, lt=1, description="tracking stops at this share of the "
+                                       "budget, mapping at its end")
+    live_min_mapping_iterations: int = Field(default=2, ge=1, description="mapping iterations per keyframe however "
+                                             "short its budget; when tracking does not fit beside them, the "
+                                             "keyframe is mapped untracked (counted)")
     live_start_timeout_s: float = Field(default=120.0, gt=0, description="how long the mapping process may take to "
                                         "start (loading the models and compiling the renderer)")
 

@@ -1,5 +1,6 @@
 """The Gaussian SLAM per mapping keyframe: the prior chained from the last tracked pose, tracking correcting a drifted
-odometry pose on a known scene, bad keyframes skipped with a log line, a rejected result keeping the prior."""
+odometry pose on a known scene, bad keyframes skipped with a log line, a rejected result keeping the prior, a time
+budget too short for tracking mapping the keyframe untracked."""
 import logging
 
 import numpy as np
@@ -7,7 +8,8 @@ import pytest
 
 from onboard.config import load_config
 from onboard.geometry.se3 import inverse
-from onboard.slam.gaussian_slam import GaussianSlam, KeyframeOutcome
+from onboard.slam.budget import TimeBudget
+from onboard.slam.gaussian_slam import NO_TIME, GaussianSlam, KeyframeOutcome
 
 from .conftest import REPO
 from .gs_scene import CAMERA, pose, rendered_record, textured_scene
@@ -85,6 +87,18 @@ def test_a_rejected_tracking_result_leaves_the_prior(scene):
     assert not outcome.tracked and outcome.reason == "jump"
     np.testing.assert_array_equal(outcome.T_world_cam, outcome.T_prior)
     np.testing.assert_allclose(outcome.T_prior, odometry, atol=1e-12)
+
+
+def test_a_budget_too_short_for_tracking_maps_the_keyframe_untracked(scene):
+    slam = GaussianSlam(_cfg(), CAMERA, None)
+    for i in range(2):  # the second keyframe is tracked: its costs are measured
+        slam.process(rendered_record(scene, pose(0.02 * i), i), TimeBudget(60.0))
+    assert slam.costs.tracking_step_s is not None
+    outcome = slam.process(rendered_record(scene, pose(0.04), 2), TimeBudget(1e-6))
+    assert outcome.reason == NO_TIME and not outcome.tracked and not outcome.rejected and not outcome.skipped
+    assert outcome.mapping_iterations == slam.cfg.gs.live_min_mapping_iterations
+    np.testing.assert_array_equal(outcome.T_world_cam, outcome.T_prior)
+    assert slam.mapper.views[-1].keyframe_id == 2  # mapped: its view joined the map's windows
 
 
 def test_an_outcome_survives_its_json():

@@ -1,5 +1,5 @@
 """Gaussian-splatting tracking: a pose 5 cm / 2 degrees off converges on a known map with the render loss alone,
-the warp loss alone and both; a rejected result keeps the start pose; keypoints whose rendered depth disagrees with
+the warp loss alone and both; a stop ends it after its fewest steps; a rejected result keeps the start pose; keypoints whose rendered depth disagrees with
 the stereo depth are left out of the warp loss."""
 import numpy as np
 import pytest
@@ -9,7 +9,7 @@ from onboard.config import TrackingConfig
 from onboard.frontend.features import DescriptorMap
 from onboard.geometry.se3 import inverse, rotation_angle_deg, transform_points
 from onboard.splat.render import render
-from onboard.tracking.gs_tracker import WarpTerms, track, warp_terms
+from onboard.tracking.gs_tracker import MIN_STEPS, WarpTerms, track, warp_terms
 
 from .gs_scene import CAMERA, pose, rendered_view, textured_scene
 
@@ -77,6 +77,13 @@ def test_a_jump_is_rejected_and_the_start_pose_stands(scene):
     result = track(scene, view, START, None, cfg)
     assert not result.accepted and result.reason == "jump"
     np.testing.assert_array_equal(result.T_world_cam, START)
+
+
+def test_a_stop_ends_tracking_after_its_fewest_steps_keeping_the_best_pose(scene):
+    view = rendered_view(scene, TRUE)
+    result = track(scene, view, START, None, TrackingConfig(warp_loss=False, **CONVERGE), stop=lambda: True)
+    assert result.iterations == MIN_STEPS and result.accepted
+    assert _errors(result.T_world_cam)[0] < _errors(START)[0]  # its best pose, a step nearer
 
 
 def test_an_empty_view_of_the_map_is_rejected(scene):

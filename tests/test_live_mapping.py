@@ -1,5 +1,5 @@
 """The live hand-over: mapping keyframes to a mapping process and outcomes back (two real OS processes over a
-pipe carrying bytes), the backlog bound dropping and counting, the last submap written to the flight folder at the
+pipe carrying bytes), the backlog bound dropping and counting, the time budget catching up with a burst, the last submap written to the flight folder at the
 end."""
 import time
 
@@ -28,7 +28,7 @@ def _wait_for(mapping, n, timeout=120.0):
 
 
 def test_keyframes_reach_the_mapping_process_and_corrections_come_back(scene, tmp_path):
-    cfg = _cfg("gs.live_backlog=3")
+    cfg = _cfg("gs.live_backlog=3", "gs.live_time_budget=false")  # every keyframe tracked, however fast they come
     open_flight(tmp_path / "flight", cfg)
     mapping = LiveMapping(cfg, tmp_path / "flight")
     try:
@@ -76,6 +76,23 @@ def test_a_full_backlog_maps_the_newest_and_catalogues_the_others(scene, tmp_pat
     assert submap.keyframes.ids.tolist() == [0, 1, 2, 3, 4, 5]  # every keyframe is in the database
     mapped = {o.index for o in outcomes}
     assert set(np.unique(submap.gaussians.keyframe_ids.numpy()).tolist()) <= mapped
+
+
+def test_under_the_time_budget_a_burst_is_mapped_whole_at_the_fewest_iterations(scene):
+    """A keyframe waiting ends the one in work at its fewest iterations: the mapping catches up instead of dropping."""
+    cfg = _cfg("gs.live_backlog=4", "gs.live_mapping_iterations=40", "gs.live_tracking_iterations=40")
+    mapping = LiveMapping(cfg)
+    try:
+        for i in range(4):
+            mapping.submit(rendered_record(scene, pose(0.01 * i), i))
+        outcomes = _wait_for(mapping, 4)
+        status = mapping.status()
+    finally:
+        mapping.close()
+    assert [o.index for o in outcomes] == [0, 1, 2, 3] and status["dropped_backlog"] == 0
+    fewest = cfg.gs.live_min_mapping_iterations
+    assert all(o.mapping_iterations == fewest for o in outcomes[:3])  # each had the next waiting
+    assert status["mapping_iterations"] < 4 * 40 / 2
 
 
 def test_a_dead_mapping_process_is_reported_and_submitting_goes_on(scene):

@@ -1,5 +1,5 @@
 """Gaussian mapping: seeding only where the map is empty or wrong, a map fitted to two views reproducing a third,
-pruning, the keyframe window, SSIM against scikit-image and its gradient against finite differences."""
+pruning, a stop ending the iterations (the live time budget), the keyframe window, SSIM against scikit-image and its gradient against finite differences."""
 import numpy as np
 import pytest
 import torch
@@ -107,6 +107,15 @@ def test_non_finite_gradients_and_gaussians_never_poison_the_map(scene):
     step = mapper.add_keyframe(rendered_view(scene, pose(0.02), 1))
     assert len(mapper) == step.gaussians and step.gaussians >= n - 7
     assert torch.isfinite(mapper.gaussians.means).all() and np.isfinite(step.loss)
+
+
+def test_a_stop_ends_the_iterations_after_the_fewest(scene):
+    mapper = GaussianMapper(MappingConfig(iterations=12))
+    assert mapper.add_keyframe(rendered_view(scene, pose(), 0)).iterations == 12
+    asked = []
+    step = mapper.add_keyframe(rendered_view(scene, pose(0.02), 1), stop=lambda: asked.append(1) or len(asked) > 2,
+                               min_iterations=3)
+    assert step.iterations == 3 + 2 and len(asked) == 3  # asked only once the fewest had run
 
 
 def test_the_window_takes_the_most_overlapping_keyframes_and_random_older_ones(scene):

@@ -280,6 +280,10 @@ def _flight_summary(flight_dir: Path) -> Optional[dict]:
             "mb": round(sum(e["bytes"] for e in flight["submaps"]) / 1e6, 2)}
 
 
+def _per(m: dict, key: str) -> str:
+    return f"{m[key] / m['processed']:.1f}" if m["processed"] else "n/a"
+
+
 def _map_rows(s: dict) -> list[str]:
     m = s.get("mapping")
     if not m:
@@ -294,7 +298,10 @@ def _map_rows(s: dict) -> list[str]:
             f"({'; '.join(parts)}) in {f.get('dir')}"
     return [f"| mapping keyframes mapped / offered (the others only catalogued) | {m['processed']} / "
             f"{m['submitted']} ({kept:.0f} %; {m['dropped_backlog']} catalogued) |",
-            f"| GS tracking: tracked / rejected / skipped | {m['tracked']} / {m['rejected']} / {m['skipped']} |",
+            f"| GS tracking: tracked / rejected / no time (mapped only) / skipped | {m['tracked']} / {m['rejected']} / "
+            f"{m['untracked']} / {m['skipped']} |",
+            f"| iterations per mapped keyframe: mapping / tracking (mean) | {_per(m, 'mapping_iterations')} / "
+            f"{_per(m, 'tracking_iterations')} |",
             f"| flight folder | {stored} |"]
 
 

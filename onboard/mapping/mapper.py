@@ -11,7 +11,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass
-from typing import Optional
+from typing import Callable, Optional
 
 import numpy as np
 import torch
@@ -31,7 +31,7 @@ log = logging.getLogger(__name__)
 @dataclass
 class MappingStep:
     """What one keyframe did to the map: Gaussians seeded / pruned / in the map after, the window's size, the last
-    loss and CPU seconds of seeding and optimisation."""
+    loss, CPU seconds of seeding and optimisation and the optimisation iterations run."""
 
     seeded: int
     pruned: int
@@ -40,6 +40,7 @@ class MappingStep:
     loss: float
     seed_s: float
     optimise_s: float
+    iterations: int = 0
 
 
 def view_loss(out: RenderOutput, view: MappingView, cfg: MappingConfig) -> torch.Tensor:
@@ -78,8 +79,11 @@ class GaussianMapper:
             if len(self) < before:
                 log.warning("gaussian map: %d Gaussians with non-finite parameters removed", before - len(self))
 
-    def add_keyframe(self, view: MappingView) -> MappingStep:
-        """Seed from ``view`` (at its pose), optimise over its window, prune."""
+    def add_keyframe(self, view: MappingView, stop: Optional[Callable[[], bool]] = None,
+                     min_iterations: int = 1) -> MappingStep:
+        """Seed from ``view`` (at its pose), optimise over its window, prune. stop: asked before each iteration once
+        ``min_iterations`` have run; True ends the optimisation there (the live time budget; None: ``cfg.iterations``,
+        always: they are the most in any case)."""
         cfg = self.cfg
         t0 = time.perf_counter()
         self.drop_non_finite()
@@ -95,9 +99,12 @@ class GaussianMapper:
         t1 = time.perf_counter()
         window = select_window(view, self.views, cfg.window_overlap, cfg.window_random, self.rng)
         self.views.append(view)
-        loss = float("nan")
+        loss, i = float("nan"), -1
         if len(self):
             for i in range(cfg.iterations):
+                if stop is not None and i >= min_iterations and stop():
+                    i -= 1
+                    break
                 target = window[0] if i % 2 == 0 or len(window) == 1 else window[1 + int(self.rng.integers(len(window) - 1))]
                 self._optimizer.zero_grad(set_to_none=True)
                 step_loss = view_loss(self.render(target), target, cfg)
@@ -110,7 +117,7 @@ class GaussianMapper:
                                                   cfg.prune_scale_factor, self._optimizer)
         else:
             pruned = 0
-        return MappingStep(len(new), pruned, len(self), len(window), loss, t1 - t0, time.perf_counter() - t1)
+        return MappingStep(len(new), pruned, len(self), len(window), loss, t1 - t0, time.perf_counter() - t1, i + 1)
 
     def _learning_rates(self) -> dict[str, float]:
         c = self.cfg

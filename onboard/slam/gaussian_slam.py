@@ -37,15 +37,19 @@ from ..mapping.view import MappingView
 from ..submap.format import Submap, encode_image
 from ..submap.keyframes import KeyframeDatabase, KeyframeEntry
 from ..tracking.gs_tracker import TrackingResult, WarpTerms, track, warp_terms
+from .budget import KeyframeCosts, TimeBudget
 
 log = logging.getLogger(__name__)
+
+NO_TIME = "no time to track"  # the reason of a keyframe mapped but not tracked: its time budget held only the mapping
 
 
 @dataclass(frozen=True)
 class KeyframeOutcome:
     """What the Gaussian SLAM made of one mapping keyframe. T_odometry: its odometry pose; T_prior: where tracking
     started; T_world_cam: the pose kept (tracked, or the prior when tracking was rejected or skipped); skipped: the
-    keyframe could not be used (no valid depth...; ``reason`` says why); matches: LightGlue matches used by L_warp."""
+    keyframe could not be used (no valid depth...; ``reason`` says why); matches: LightGlue matches used by L_warp;
+    tracking_iterations / mapping_iterations: the steps each ran."""
 
     index: int
     stamp_ns: int
@@ -62,13 +66,15 @@ class KeyframeOutcome:
     tracking_iterations: int = 0
     submap_id: int = 0
     closed_submap: bool = False
+    mapping_iterations: int = 0
 
     def to_json(self) -> dict:
         return {"index": self.index, "stamp_ns": self.stamp_ns, "T_odometry": self.T_odometry.tolist(),
                 "T_prior": self.T_prior.tolist(), "T_world_cam": self.T_world_cam.tolist(), "tracked": self.tracked,
                 "skipped": self.skipped, "reason": self.reason, "matches": self.matches, "gaussians": self.gaussians,
                 "seeded": self.seeded, "timings_s": self.timings_s, "tracking_iterations": self.tracking_iterations,
-                "submap_id": self.submap_id, "closed_submap": self.closed_submap}
+                "submap_id": self.submap_id, "closed_submap": self.closed_submap,
+                "mapping_iterations": self.mapping_iterations}
 
     @classmethod
     def from_json(cls, d: dict) -> "KeyframeOutcome":
@@ -77,12 +83,13 @@ class KeyframeOutcome:
         return cls(int(d["index"]), int(d["stamp_ns"]), poses["T_odometry"], poses["T_prior"], poses["T_world_cam"],
                    bool(d["tracked"]), bool(d["skipped"]), str(d["reason"]), int(d["matches"]), int(d["gaussians"]),
                    int(d["seeded"]), {str(k): float(v) for k, v in d["timings_s"].items()},
-                   int(d["tracking_iterations"]), int(d["submap_id"]), bool(d["closed_submap"]))
+                   int(d["tracking_iterations"]), int(d["submap_id"]), bool(d["closed_submap"]),
+                   int(d["mapping_iterations"]))
 
     @property
     def rejected(self) -> bool:
         """Tracking ran and its result was rejected (the prior stands)."""
-        return not self.tracked and not self.skipped and self.reason not in ("first keyframe", "empty map")
+        return not self.tracked and not self.skipped and self.reason not in ("first keyframe", "empty map", NO_TIME)
 
     @property
     def correction(self) -> np.ndarray:
@@ -131,6 +138,7 @@ class GaussianSlam:
         self.on_submap = on_submap
         self.submap = _ActiveSubmap(first_submap_id)
         self.mapper = self._new_mapper()
+        self.costs = KeyframeCosts(cfg.gs.live_min_mapping_iterations)
         self.outcomes: list[KeyframeOutcome] = []
         self.gaussian_counts: list[tuple[int, int]] = []  # (keyframe index, Gaussians after it)
         self._previous: Optional[_Previous] = None
@@ -139,8 +147,14 @@ class GaussianSlam:
         """An empty map for the active submap (its window's random choice seeded by the submap id)."""
         return GaussianMapper(self.cfg.mapping, seed=self.cfg.gs.seed + self.submap.submap_id, backend=self.backend)
 
-    def process(self, record: KeyframeRecord) -> KeyframeOutcome:
-        """Track and map one mapping keyframe; bad input (no valid depth, NaN) gives a skipped outcome and a log line."""
+    def process(self, record: KeyframeRecord, budget: Optional[TimeBudget] = None) -> KeyframeOutcome:
+        """Track and map one mapping keyframe; bad input (no valid depth, NaN) gives a skipped outcome and a log line.
+        budget: the live mapping's time for the whole keyframe: tracking stops at ``gs.live_tracking_share`` of it,
+        mapping at its end, each after its fewest iterations; when the costs measured so far say tracking does not
+        fit beside the mapping, it is left out (reason ``NO_TIME``; see ``onboard.slam.budget``). None: the
+        configured iterations, always."""
+        track_stop = None if budget is None else budget.stop_at(self.cfg.gs.live_tracking_share)
+        map_stop = None if budget is None else budget.stop_at(1.0)
         timings: dict[str, float] = {}
         prior = self._prior(record)
         problem = self._check(record)
@@ -153,27 +167,31 @@ class GaussianSlam:
         self.mapper.drop_non_finite()
         result: Optional[TrackingResult] = None
         matches = 0
-        if len(self.mapper) and self._previous is not None:
+        no_time = budget is not None and len(self.mapper) > 0 and self._previous is not None and \
+            not self.costs.tracking_fits(budget.seconds)
+        if len(self.mapper) and self._previous is not None and not no_time:
             t = time.perf_counter()
             warp = self._warp_terms(record, view)
             timings["match"] = time.perf_counter() - t
             matches = 0 if warp is None else len(warp)
-            result = track(self.mapper.gaussians, view, prior, warp, self.cfg.tracking, self.backend)
+            result = track(self.mapper.gaussians, view, prior, warp, self.cfg.tracking, self.backend, track_stop)
             timings["track"] = result.seconds
             view.T_world_cam = result.T_world_cam
-        step: MappingStep = self.mapper.add_keyframe(view)
+        step: MappingStep = self.mapper.add_keyframe(view, map_stop, self.cfg.gs.live_min_mapping_iterations)
         timings["seed"], timings["map"] = step.seed_s, step.optimise_s
         tracked = result is not None and result.accepted
         submap_id = self.submap.submap_id
         closed, boundary_step = self._add_to_submap(record, view, tracked, timings)
         step = boundary_step or step
         self.gaussian_counts.append((record.index, step.gaussians))
+        self.costs.observe(timings, 0 if result is None else result.iterations, step.iterations)
         reason = "" if result is None else result.reason
         if result is None:
-            reason = "first keyframe" if len(self.outcomes) == 0 else "empty map"
+            reason = NO_TIME if no_time else "first keyframe" if len(self.outcomes) == 0 else "empty map"
         return self._keep(KeyframeOutcome(record.index, record.stamp_ns, record.T_world_cam, prior, view.T_world_cam,
                                           tracked, False, reason, matches, step.gaussians, step.seeded, timings,
-                                          0 if result is None else result.iterations, submap_id, closed))
+                                          0 if result is None else result.iterations, submap_id, closed,
+                                          step.iterations))
 
     def catalogue(self, record: KeyframeRecord) -> KeyframeOutcome:
         """A mapping keyframe the mapping had no time for: into the submap's keyframe database (for loop closure) at

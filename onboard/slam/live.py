@@ -7,7 +7,11 @@ The live hand-over is a ``multiprocessing`` pipe carrying bytes only, never pick
 when it is full the oldest waiting one is not mapped but only catalogued: its entry goes into the submap's keyframe
 database (loop closure needs every keyframe; cataloguing costs milliseconds) and it is counted (``dropped_backlog``:
 not mapped). Beyond ``CATALOGUE_BACKLOG`` more waiting, the oldest is dropped outright (``dropped_catalogue``).
-If the mapping process dies, the odometry goes on uncorrected and the status says so.
+Each keyframe to map goes with its time budget (``gs.live_time_budget``): a share of the mean interval between the
+last mapping keyframes, divided among those waiting, and ended early once another keyframe waits (a count in shared
+memory), so that tracking and mapping run as many iterations as the flight leaves time for (at most the configured
+ones) instead of falling behind (``onboard.slam.budget``). If the mapping process dies, the odometry
+goes on uncorrected and the status says so.
 
 With a flight folder (opened by ``onboard.submap.store.open_flight``), the closed submaps are written into it where
 the mapping runs, and :meth:`close` writes the last one and marks the flight complete.
@@ -21,6 +25,7 @@ import json
 import logging
 import multiprocessing
 import os
+import struct
 import threading
 import time
 from pathlib import Path
@@ -33,12 +38,14 @@ from ..frontend.features import REPO_MODELS, LightGlueMatcher
 from ..frontend.keyframe_record import KeyframeRecord
 from ..geometry.camera import PinholeIntrinsics, StereoCalibration
 from ..submap.store import SubmapStore
-from .gaussian_slam import GaussianSlam, KeyframeOutcome
+from .budget import TimeBudget
+from .gaussian_slam import NO_TIME, GaussianSlam, KeyframeOutcome
 
 log = logging.getLogger(__name__)
 
 _KEYFRAME, _CATALOGUE, _FINISH, _QUIT = b"K", b"C", b"F", b"Q"
 CATALOGUE_BACKLOG = 32  # keyframes waiting to be catalogued at most (each takes milliseconds in the mapping process)
+BUDGET_WINDOW = 8  # submission intervals the time budget is the mean of
 _READY, _OUTCOME, _FINISHED, _ERROR = b"R", b"O", b"D", b"E"
 
 
@@ -52,16 +59,22 @@ class _Counts:
         self.tracked = 0
         self.rejected = 0
         self.skipped = 0
+        self.untracked = 0  # mapped, but its time budget held no tracking
         self.gaussians = 0
         self.last_ms = 0.0
+        self.mapping_iterations = 0  # over all mapped keyframes
+        self.tracking_iterations = 0
 
     def add(self, outcome: KeyframeOutcome, seconds: float) -> None:
         self.processed += 1
         self.tracked += outcome.tracked
         self.skipped += outcome.skipped
         self.rejected += outcome.rejected
+        self.untracked += outcome.reason == NO_TIME
         self.gaussians = outcome.gaussians
         self.last_ms = seconds * 1e3
+        self.mapping_iterations += outcome.mapping_iterations
+        self.tracking_iterations += outcome.tracking_iterations
 
     def as_dict(self) -> dict:
         return dict(vars(self))
@@ -118,10 +131,12 @@ class InlineMapping:
 
 
 def _warm_up(slam: GaussianSlam) -> None:
-    """Run the renderer's kernels once (forward and backward, map and pose) so that numba has them compiled (or loaded
-    from its cache) before the first keyframe."""
+    """Run what the first keyframe runs once, before it comes: the renderer's kernels (forward and backward, map and
+    pose: numba compiles them or loads them from its cache), an Adam step (its first one imports seconds of torch)
+    and a LightGlue match (onnxruntime's first run allocates its arena)."""
     import torch
 
+    from ..frontend.features import Features
     from ..mapping.losses import ssim
     from ..splat.gaussians import GaussianMap
     from ..splat.render import render
@@ -129,9 +144,20 @@ def _warm_up(slam: GaussianSlam) -> None:
     cam = slam.intrinsics.scaled(0.1)
     g = GaussianMap.create(np.array([[0.0, 0.0, 3.0]]), np.array([0.2]), np.array([[0.5, 0.5, 0.5]]), np.array([0.5]),
                            isotropic=True)
+    optimizer = g.optimizer({name: 1e-3 for name in g.parameters()})
     delta = torch.zeros(6, requires_grad=True)
     out = render(g, cam, np.eye(4), pose_delta=delta)
     (out.color.sum() + out.depth.sum() + out.silhouette.sum() + ssim(out.color, out.color.detach())).backward()
+    optimizer.step()
+    if slam.matcher is not None:
+        rng = np.random.default_rng(0)
+        size = (slam.intrinsics.width, slam.intrinsics.height)
+        n, dim = slam.cfg.features.max_keypoints, 128
+        keypoints = (rng.random((n, 2)) * size).astype(np.float32)
+        descriptors = rng.standard_normal((n, dim)).astype(np.float32)
+        descriptors /= np.linalg.norm(descriptors, axis=1, keepdims=True)
+        features = Features(keypoints, np.full(n, 0.5, np.float32), descriptors, size)
+        slam.matcher.match(features, features)
 
 
 def live_config(cfg: Config) -> Config:
@@ -145,8 +171,9 @@ def live_config(cfg: Config) -> Config:
     return cfg.model_copy(update={"mapping": mapping, "tracking": tracking})
 
 
-def _worker(conn, config_json: str, flight_dir: Optional[str]) -> None:
-    """The mapping process: records in, outcomes out, until told to quit or the pipe closes."""
+def _worker(conn, config_json: str, flight_dir: Optional[str], waiting_to_map) -> None:
+    """The mapping process: records in, outcomes out, until told to quit or the pipe closes. waiting_to_map: the shared
+    count of keyframes waiting to be mapped (a nonzero count ends the current keyframe's time budget)."""
     try:
         os.nice(Config.model_validate_json(config_json).gs.live_nice)
     except OSError:
@@ -159,7 +186,8 @@ def _worker(conn, config_json: str, flight_dir: Optional[str]) -> None:
     numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
     torch.set_num_threads(threads)
     models = REPO_MODELS if cfg.features.models_dir is None else cfg.resolve_path(cfg.features.models_dir)
-    matcher = LightGlueMatcher(cfg.features, models) if cfg.tracking.warp_loss else None
+    features = cfg.features.model_copy(update={"threads": threads})  # one thread: no onnxruntime pool spinning
+    matcher = LightGlueMatcher(features, models) if cfg.tracking.warp_loss else None
     slam, store = slam_with_store(cfg, cfg.rig.calibration.intrinsics, matcher, flight_dir)
     _warm_up(slam)
     conn.send_bytes(_READY)
@@ -170,9 +198,13 @@ def _worker(conn, config_json: str, flight_dir: Optional[str]) -> None:
             return
         kind, body = message[:1], message[1:]
         try:
+            if kind == _KEYFRAME:
+                budget = struct.unpack("<d", body[:8])[0]
+                outcome = slam.process(KeyframeRecord.from_bytes(body[8:]), None if np.isnan(budget) else
+                                       TimeBudget(budget, lambda: waiting_to_map.value > 0))
+            elif kind == _CATALOGUE:
+                outcome = slam.catalogue(KeyframeRecord.from_bytes(body))
             if kind in (_KEYFRAME, _CATALOGUE):
-                record = KeyframeRecord.from_bytes(body)
-                outcome = slam.process(record) if kind == _KEYFRAME else slam.catalogue(record)
                 reply = {"outcome": outcome.to_json(), "submap": slam.submap.submap_id,
                          "store": None if store is None else store.status()}
                 conn.send_bytes(_OUTCOME + json.dumps(reply).encode())
@@ -197,7 +229,9 @@ class LiveMapping:
         context = multiprocessing.get_context("spawn")
         self._conn, child = context.Pipe()
         folder = None if flight_dir is None else str(Path(flight_dir).resolve())
-        self._process = context.Process(target=_worker, args=(child, cfg.model_dump_json(), folder),
+        self._waiting_to_map = context.Value("i", 0, lock=False)  # shared memory: read by the mapping process
+        self._process = context.Process(target=_worker, args=(child, cfg.model_dump_json(), folder,
+                                                              self._waiting_to_map),
                                          name="lsg-mapping", daemon=True)
         self._process.start()
         child.close()
@@ -211,6 +245,7 @@ class LiveMapping:
             raise RuntimeError(f"the mapping process did not start within {cfg.gs.live_start_timeout_s:g} s (exit code "
                                f"{self._process.exitcode}; its error is above); gs.enabled=false runs without the map")
         self._pending: collections.deque[list] = collections.deque()  # [record, map it]
+        self._submitted_at: collections.deque[float] = collections.deque(maxlen=BUDGET_WINDOW + 1)
         self._outcomes: list[KeyframeOutcome] = []
         self._lock = threading.Condition()
         self._closing = False
@@ -224,6 +259,7 @@ class LiveMapping:
         only be catalogued (see the module docstring)."""
         with self._lock:
             self.counts.submitted += 1
+            self._submitted_at.append(time.monotonic())
             to_map = [item for item in self._pending if item[1]]
             if len(to_map) >= self.cfg.gs.live_backlog:
                 to_map[0][1] = False
@@ -232,6 +268,7 @@ class LiveMapping:
                 del self._pending[next(i for i, item in enumerate(self._pending) if not item[1])]
                 self.counts.dropped_catalogue += 1
             self._pending.append([record, True])
+            self._count_waiting()
             self._lock.notify()
 
     def take_outcomes(self) -> list[KeyframeOutcome]:
@@ -248,11 +285,16 @@ class LiveMapping:
                 if not self._pending:
                     return
                 record, map_it = self._pending.popleft()
-            if not map_it:  # cataloguing reads no dense descriptor map: the biggest part of a record, not sent
+                self._count_waiting()
+                budget = self._budget_s() if map_it else None
+            if map_it:
+                header = _KEYFRAME + struct.pack("<d", float("nan") if budget is None else budget)
+            else:  # cataloguing reads no dense descriptor map: the biggest part of a record, not sent
                 record = dataclasses.replace(record, features=dataclasses.replace(record.features, descriptor_map=None))
+                header = _CATALOGUE
             t = time.perf_counter()
             try:
-                self._conn.send_bytes((_KEYFRAME if map_it else _CATALOGUE) + record.to_bytes())
+                self._conn.send_bytes(header + record.to_bytes())
                 reply = self._conn.recv_bytes()
             except (EOFError, OSError, BrokenPipeError) as e:
                 self._fail(f"the mapping process is gone ({type(e).__name__})")
@@ -271,12 +313,27 @@ class LiveMapping:
                 self._errors += 1
                 log.warning("mapping process: keyframe %d failed: %s", record.index, reply[1:].decode(errors="replace"))
 
+    def _count_waiting(self) -> None:
+        """Tell the mapping process how many keyframes wait to be mapped (under the lock)."""
+        self._waiting_to_map.value = sum(1 for item in self._pending if item[1])
+
+    def _budget_s(self) -> Optional[float]:
+        """The next keyframe's time budget (under the lock, once it is taken from the backlog): ``gs.live_budget_share``
+        of the mean interval between the last ``BUDGET_WINDOW`` submissions, shared with the keyframes still waiting
+        to be mapped (before two: ``gs.live_first_interval_s``; None: ``gs.live_time_budget`` off)."""
+        g, times = self.cfg.gs, self._submitted_at
+        if not g.live_time_budget:
+            return None
+        interval = (times[-1] - times[0]) / (len(times) - 1) if len(times) > 1 else g.live_first_interval_s
+        return g.live_budget_share * interval / (1 + self._waiting_to_map.value)
+
     def _fail(self, why: str) -> None:
         if self.failed is None:
             log.error("gaussian map: %s; the odometry goes on uncorrected", why)
         self.failed = why
         with self._lock:
             self._pending.clear()
+            self._count_waiting()
 
     def status(self) -> dict:
         with self._lock:

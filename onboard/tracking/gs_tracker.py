@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Optional
+from typing import Callable, Optional
 
 import numpy as np
 import torch
@@ -38,6 +38,7 @@ from ..splat.projection import se3_exp
 from ..splat.render import RenderOutput, render
 
 IMPROVEMENT = 1e-3  # a step counts as progress when it lowers the best loss by this fraction
+MIN_STEPS = 2  # steps run however early ``stop`` says so
 
 
 @dataclass
@@ -121,8 +122,9 @@ def warp_loss(terms: WarpTerms, T_world_cam: torch.Tensor, view: MappingView, ga
 
 
 def track(gaussians: GaussianMap, view: MappingView, T_start: np.ndarray, warp: Optional[WarpTerms],
-          cfg: TrackingConfig, backend: str = "auto") -> TrackingResult:
-    """Optimise the pose of ``view`` (its image and stereo depth) from ``T_start`` against ``gaussians``."""
+          cfg: TrackingConfig, backend: str = "auto", stop: Optional[Callable[[], bool]] = None) -> TrackingResult:
+    """Optimise the pose of ``view`` (its image and stereo depth) from ``T_start`` against ``gaussians``. stop: asked
+    before each step once ``MIN_STEPS`` have run; True ends tracking there (the live time budget; None: never)."""
     t0 = time.perf_counter()
     dtype = gaussians.means.dtype
     T0 = torch.as_tensor(T_start, dtype=dtype)
@@ -137,6 +139,9 @@ def track(gaussians: GaussianMap, view: MappingView, T_start: np.ndarray, warp: 
     best = (float("inf"), np.zeros(6))
     start_loss, coverage, since_best, iterations = float("nan"), 0.0, 0, 0
     for iterations in range(1, cfg.iterations + 1):
+        if stop is not None and iterations > MIN_STEPS and stop():
+            iterations -= 1
+            break
         optimizer.zero_grad(set_to_none=True)
         delta = torch.cat([rho, phi])
         loss = delta.sum() * 0.0
