@@ -236,7 +236,9 @@ class GaussianMapConfig(_Section):
     live_backlog: int = Field(default=2, ge=1, description="mapping keyframes waiting for the mapping process; "
                               "when full the oldest is only catalogued into the keyframe database, not "
                               "mapped (counted)")
-    live_nice: int = Field(default=10, ge=0, le=19, description="the mapping process's nice value")
+    live_nice: int = Field(default=19, ge=0, le=19, description="the mapping process's nice value (19: below the "
+                           "odometry's keyframe thread, nice 10, which it would otherwise slow into resets on a few "
+                           "cores)")
     live_threads: int = Field(default=1, ge=1, description="numba / torch / onnxruntime threads of the "
                               "mapping process")
     live_mapping_iterations: Optional[int] = Field(default=20, gt=0, description="mapping.iterations in the mapping "
@@ -254,7 +256,7 @@ class GaussianMapConfig(_Section):
                                          "keyframes have come")
     live_tracking_share: float = Field(default=0.4, gt=0, lt=1, description="tracking stops at this share of the "
                                        "budget, mapping at its end")
-    live_min_mapping_iterations: int = Field(default=2, ge=1, description="mapping iterations per keyframe however "
+    live_min_mapping_iterations: int = Field(default=1, ge=1, description="mapping iterations per keyframe however "
                                              "short its budget; when tracking does not fit beside them, the "
                                              "keyframe is mapped untracked (counted)")
     live_start_timeout_s: float = Field(default=120.0, gt=0, description="how long the mapping process may take to "

@@ -42,6 +42,12 @@ def test_tracking_is_re_measured_once_in_refresh_keyframes():
     assert fits == ([False] * (REFRESH - 1) + [True]) * 2
 
 
+def test_no_re_measuring_while_a_keyframe_waits():
+    costs = _measured()
+    assert not any(costs.tracking_fits(0.1) for _ in range(REFRESH - 1))
+    assert not costs.tracking_fits(0.1, waiting=True) and costs.tracking_fits(0.1)
+
+
 def test_costs_are_running_means():
     costs = _measured(match=1.0)
     costs.observe({"match": 0.0}, 0, 0)  # a keyframe with a match but no tracking steps or mapping

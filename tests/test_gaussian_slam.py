@@ -1,7 +1,8 @@
 """The Gaussian SLAM per mapping keyframe: the prior chained from the last tracked pose, tracking correcting a drifted
-odometry pose on a known scene, bad keyframes skipped with a log line, a rejected result keeping the prior, a time
-budget too short for tracking mapping the keyframe untracked."""
+odometry pose on a known scene, bad keyframes skipped with a log line, a rejected result keeping the prior, a keyframe
+without time to track mapped untracked."""
 import logging
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -50,7 +51,6 @@ def test_tracking_reduces_a_drifted_odometry_error_and_the_next_prior_follows(sc
 
 
 def _with_pose(record, T):
-    from dataclasses import replace
     return replace(record, T_world_cam=T)
 
 
@@ -89,12 +89,13 @@ def test_a_rejected_tracking_result_leaves_the_prior(scene):
     np.testing.assert_allclose(outcome.T_prior, odometry, atol=1e-12)
 
 
-def test_a_budget_too_short_for_tracking_maps_the_keyframe_untracked(scene):
+def test_a_keyframe_without_time_to_track_is_mapped_untracked_at_the_fewest_iterations(scene):
     slam = GaussianSlam(_cfg(), CAMERA, None)
-    for i in range(2):  # the second keyframe is tracked: its costs are measured
+    for i in range(2):
         slam.process(rendered_record(scene, pose(0.02 * i), i), TimeBudget(60.0))
-    assert slam.costs.tracking_step_s is not None
-    outcome = slam.process(rendered_record(scene, pose(0.04), 2), TimeBudget(1e-6))
+    record = rendered_record(scene, pose(0.04), 2)
+    outcome = slam.process(replace(record, features=replace(record.features, descriptor_map=None)), TimeBudget(1e-6),
+                           track_it=False)
     assert outcome.reason == NO_TIME and not outcome.tracked and not outcome.rejected and not outcome.skipped
     assert outcome.mapping_iterations == slam.cfg.gs.live_min_mapping_iterations
     np.testing.assert_array_equal(outcome.T_world_cam, outcome.T_prior)

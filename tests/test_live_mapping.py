@@ -91,7 +91,8 @@ def test_under_the_time_budget_a_burst_is_mapped_whole_at_the_fewest_iterations(
         mapping.close()
     assert [o.index for o in outcomes] == [0, 1, 2, 3] and status["dropped_backlog"] == 0
     fewest = cfg.gs.live_min_mapping_iterations
-    assert all(o.mapping_iterations == fewest for o in outcomes[:3])  # each had the next waiting
+    iterations = [(o.index, o.mapping_iterations, o.tracking_iterations, o.reason) for o in outcomes]
+    assert all(o.mapping_iterations == fewest for o in outcomes[:3]), iterations  # each had the next waiting
     assert status["mapping_iterations"] < 4 * 40 / 2
 
 

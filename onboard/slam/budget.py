@@ -1,5 +1,7 @@
 """The live mapping's time budget per keyframe (:class:`TimeBudget`), what a keyframe's tracking and mapping cost on
-this computer now, and whether its tracking fits the budget beside its mapping (:class:`KeyframeCosts`).
+this computer now, and whether its tracking fits the budget beside its mapping (:class:`KeyframeCosts`, kept by the
+live hand-over from the timings the mapping process reports, so that an untracked keyframe is sent without what
+only tracking reads).
 
 A budget ends at its seconds or as soon as another mapping keyframe is waiting, whichever comes first: then tracking
 and mapping stop at their fewest steps, and the mapping process never falls behind by more than those.
@@ -8,7 +10,8 @@ The map comes first: it is what the flight leaves behind (and what offboard refi
 tracked pose corrects the odometry by millimetres on these flights. So when a keyframe's budget does not hold both
 tracking (the LightGlue match and its fewest steps) and the fewest mapping iterations, tracking is left out and the
 odometry's prior stands. Costs are running means of what the last keyframes measured (CPU share changes with the
-load); tracking runs at least once in ``REFRESH`` keyframes so that its cost stays measured.
+load); tracking runs at least once in ``REFRESH`` keyframes (at the first after them with none waiting) so that its
+cost stays measured.
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ from typing import Callable, Optional
 from ..tracking.gs_tracker import MIN_STEPS
 
 ALPHA = 0.3  # weight of the newest measurement in the running means
-REFRESH = 8  # at least one keyframe in this many is tracked
+REFRESH = 8  # at least one keyframe in this many is tracked (when none waits)
 
 
 @dataclass(frozen=True)
@@ -65,11 +68,12 @@ class KeyframeCosts:
         if mapping_iterations and "map" in timings:
             self.mapping_iteration_s = _mean(self.mapping_iteration_s, timings["map"] / mapping_iterations)
 
-    def tracking_fits(self, budget_s: float) -> bool:
+    def tracking_fits(self, budget_s: float, waiting: bool = False) -> bool:
         """Whether tracking and the fewest mapping iterations fit ``budget_s`` (unmeasured costs: yes; and yes once
-        ``REFRESH`` - 1 keyframes in a row were left untracked). Counts the keyframes left untracked."""
+        ``REFRESH`` - 1 keyframes in a row were left untracked, unless a keyframe is ``waiting``). Counts the
+        keyframes left untracked."""
         costs = (self.match_s, self.tracking_step_s, self.seed_s, self.mapping_iteration_s)
-        if any(c is None for c in costs) or self._untracked >= REFRESH - 1:
+        if any(c is None for c in costs) or (self._untracked >= REFRESH - 1 and not waiting):
             self._untracked = 0
             return True
         needed = self.match_s + MIN_STEPS * self.tracking_step_s + self.seed_s + \

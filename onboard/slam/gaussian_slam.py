@@ -37,7 +37,7 @@ from ..mapping.view import MappingView
 from ..submap.format import Submap, encode_image
 from ..submap.keyframes import KeyframeDatabase, KeyframeEntry
 from ..tracking.gs_tracker import TrackingResult, WarpTerms, track, warp_terms
-from .budget import KeyframeCosts, TimeBudget
+from .budget import TimeBudget
 
 log = logging.getLogger(__name__)
 
@@ -138,7 +138,6 @@ class GaussianSlam:
         self.on_submap = on_submap
         self.submap = _ActiveSubmap(first_submap_id)
         self.mapper = self._new_mapper()
-        self.costs = KeyframeCosts(cfg.gs.live_min_mapping_iterations)
         self.outcomes: list[KeyframeOutcome] = []
         self.gaussian_counts: list[tuple[int, int]] = []  # (keyframe index, Gaussians after it)
         self._previous: Optional[_Previous] = None
@@ -147,12 +146,12 @@ class GaussianSlam:
         """An empty map for the active submap (its window's random choice seeded by the submap id)."""
         return GaussianMapper(self.cfg.mapping, seed=self.cfg.gs.seed + self.submap.submap_id, backend=self.backend)
 
-    def process(self, record: KeyframeRecord, budget: Optional[TimeBudget] = None) -> KeyframeOutcome:
+    def process(self, record: KeyframeRecord, budget: Optional[TimeBudget] = None, track_it: bool = True) -> \
+            KeyframeOutcome:
         """Track and map one mapping keyframe; bad input (no valid depth, NaN) gives a skipped outcome and a log line.
         budget: the live mapping's time for the whole keyframe: tracking stops at ``gs.live_tracking_share`` of it,
-        mapping at its end, each after its fewest iterations; when the costs measured so far say tracking does not
-        fit beside the mapping, it is left out (reason ``NO_TIME``; see ``onboard.slam.budget``). None: the
-        configured iterations, always."""
+        mapping at its end, each after its fewest iterations (None: the configured iterations, always). track_it
+        False: mapped at the prior, untracked (reason ``NO_TIME``: the live budget had no time for tracking)."""
         track_stop = None if budget is None else budget.stop_at(self.cfg.gs.live_tracking_share)
         map_stop = None if budget is None else budget.stop_at(1.0)
         timings: dict[str, float] = {}
@@ -167,8 +166,7 @@ class GaussianSlam:
         self.mapper.drop_non_finite()
         result: Optional[TrackingResult] = None
         matches = 0
-        no_time = budget is not None and len(self.mapper) > 0 and self._previous is not None and \
-            not self.costs.tracking_fits(budget.seconds)
+        no_time = not track_it and len(self.mapper) > 0 and self._previous is not None
         if len(self.mapper) and self._previous is not None and not no_time:
             t = time.perf_counter()
             warp = self._warp_terms(record, view)
@@ -184,7 +182,6 @@ class GaussianSlam:
         closed, boundary_step = self._add_to_submap(record, view, tracked, timings)
         step = boundary_step or step
         self.gaussian_counts.append((record.index, step.gaussians))
-        self.costs.observe(timings, 0 if result is None else result.iterations, step.iterations)
         reason = "" if result is None else result.reason
         if result is None:
             reason = NO_TIME if no_time else "first keyframe" if len(self.outcomes) == 0 else "empty map"

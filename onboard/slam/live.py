@@ -10,7 +10,9 @@ not mapped). Beyond ``CATALOGUE_BACKLOG`` more waiting, the oldest is dropped ou
 Each keyframe to map goes with its time budget (``gs.live_time_budget``): a share of the mean interval between the
 last mapping keyframes, divided among those waiting, and ended early once another keyframe waits (a count in shared
 memory), so that tracking and mapping run as many iterations as the flight leaves time for (at most the configured
-ones) instead of falling behind (``onboard.slam.budget``). If the mapping process dies, the odometry
+ones) instead of falling behind. Where the costs the mapping process reported say tracking does not fit beside the
+fewest mapping iterations, the keyframe goes to be mapped untracked, without its dense descriptor map (only tracking
+reads it, and it is most of a record's bytes); see ``onboard.slam.budget``. If the mapping process dies, the odometry
 goes on uncorrected and the status says so.
 
 With a flight folder (opened by ``onboard.submap.store.open_flight``), the closed submaps are written into it where
@@ -38,7 +40,7 @@ from ..frontend.features import REPO_MODELS, LightGlueMatcher
 from ..frontend.keyframe_record import KeyframeRecord
 from ..geometry.camera import PinholeIntrinsics, StereoCalibration
 from ..submap.store import SubmapStore
-from .budget import TimeBudget
+from .budget import KeyframeCosts, TimeBudget
 from .gaussian_slam import NO_TIME, GaussianSlam, KeyframeOutcome
 
 log = logging.getLogger(__name__)
@@ -46,6 +48,8 @@ log = logging.getLogger(__name__)
 _KEYFRAME, _CATALOGUE, _FINISH, _QUIT = b"K", b"C", b"F", b"Q"
 CATALOGUE_BACKLOG = 32  # keyframes waiting to be catalogued at most (each takes milliseconds in the mapping process)
 BUDGET_WINDOW = 8  # submission intervals the time budget is the mean of
+_KEYFRAME_HEADER = "<d?"  # a keyframe to map: its time budget in s (NaN: none), whether to track it
+_KEYFRAME_HEADER_SIZE = struct.calcsize(_KEYFRAME_HEADER)
 _READY, _OUTCOME, _FINISHED, _ERROR = b"R", b"O", b"D", b"E"
 
 
@@ -199,9 +203,9 @@ def _worker(conn, config_json: str, flight_dir: Optional[str], waiting_to_map) -
         kind, body = message[:1], message[1:]
         try:
             if kind == _KEYFRAME:
-                budget = struct.unpack("<d", body[:8])[0]
-                outcome = slam.process(KeyframeRecord.from_bytes(body[8:]), None if np.isnan(budget) else
-                                       TimeBudget(budget, lambda: waiting_to_map.value > 0))
+                budget, track_it = struct.unpack(_KEYFRAME_HEADER, body[:_KEYFRAME_HEADER_SIZE])
+                budget = None if np.isnan(budget) else TimeBudget(budget, lambda: waiting_to_map.value > 0)
+                outcome = slam.process(KeyframeRecord.from_bytes(body[_KEYFRAME_HEADER_SIZE:]), budget, bool(track_it))
             elif kind == _CATALOGUE:
                 outcome = slam.catalogue(KeyframeRecord.from_bytes(body))
             if kind in (_KEYFRAME, _CATALOGUE):
@@ -246,6 +250,7 @@ class LiveMapping:
                                f"{self._process.exitcode}; its error is above); gs.enabled=false runs without the map")
         self._pending: collections.deque[list] = collections.deque()  # [record, map it]
         self._submitted_at: collections.deque[float] = collections.deque(maxlen=BUDGET_WINDOW + 1)
+        self._costs = KeyframeCosts(cfg.gs.live_min_mapping_iterations)  # what tracking and mapping cost there
         self._outcomes: list[KeyframeOutcome] = []
         self._lock = threading.Condition()
         self._closing = False
@@ -287,11 +292,14 @@ class LiveMapping:
                 record, map_it = self._pending.popleft()
                 self._count_waiting()
                 budget = self._budget_s() if map_it else None
+                track_it = map_it and (budget is None or
+                                       self._costs.tracking_fits(budget, self._waiting_to_map.value > 0))
             if map_it:
-                header = _KEYFRAME + struct.pack("<d", float("nan") if budget is None else budget)
-            else:  # cataloguing reads no dense descriptor map: the biggest part of a record, not sent
-                record = dataclasses.replace(record, features=dataclasses.replace(record.features, descriptor_map=None))
+                header = _KEYFRAME + struct.pack(_KEYFRAME_HEADER, float("nan") if budget is None else budget, track_it)
+            else:
                 header = _CATALOGUE
+            if not track_it:  # only tracking reads the dense descriptor map: 90 % of a record (21 MB at 640x480)
+                record = dataclasses.replace(record, features=dataclasses.replace(record.features, descriptor_map=None))
             t = time.perf_counter()
             try:
                 self._conn.send_bytes(header + record.to_bytes())
@@ -306,6 +314,8 @@ class LiveMapping:
                     if map_it:
                         self.counts.add(outcome, time.perf_counter() - t)
                         self._outcomes.append(outcome)
+                        self._costs.observe(outcome.timings_s, outcome.tracking_iterations,
+                                            outcome.mapping_iterations)
                     else:  # its pose is the prior: nothing to correct the odometry with
                         self.counts.catalogued += 1
                     self.store_status, self.submap_id = message["store"], message["submap"]
