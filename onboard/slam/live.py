@@ -156,7 +156,7 @@ def _warm_up(slam: GaussianSlam) -> None:
     if slam.matcher is not None:
         rng = np.random.default_rng(0)
         size = (slam.intrinsics.width, slam.intrinsics.height)
-        n, dim = slam.cfg.features.max_keypoints, 128
+        n, dim = slam.cfg.features.max_keypoints, 128  # ALIKED-n16's descriptor size
         keypoints = (rng.random((n, 2)) * size).astype(np.float32)
         descriptors = rng.standard_normal((n, dim)).astype(np.float32)
         descriptors /= np.linalg.norm(descriptors, axis=1, keepdims=True)
