@@ -81,10 +81,11 @@ def test_a_full_backlog_maps_the_newest_and_catalogues_the_others(scene, tmp_pat
 def test_under_the_time_budget_a_burst_is_mapped_whole_at_the_fewest_iterations(scene):
     """A keyframe waiting ends the one in work at its fewest iterations: the mapping catches up instead of dropping."""
     cfg = _cfg("gs.live_backlog=4", "gs.live_mapping_iterations=40", "gs.live_tracking_iterations=40")
+    records = [rendered_record(scene, pose(0.01 * i), i) for i in range(4)]  # rendered first: submitted at once
     mapping = LiveMapping(cfg)
     try:
-        for i in range(4):
-            mapping.submit(rendered_record(scene, pose(0.01 * i), i))
+        for r in records:
+            mapping.submit(r)
         outcomes = _wait_for(mapping, 4)
         status = mapping.status()
     finally:
