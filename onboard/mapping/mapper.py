@@ -81,8 +81,8 @@ class GaussianMapper:
 
     def add_keyframe(self, view: MappingView, stop: Optional[Callable[[], bool]] = None,
                      min_iterations: int = 1) -> MappingStep:
-        """Seed from ``view`` (at its pose), optimise over its window, prune. stop: asked before each iteration once
-        ``min_iterations`` have run; True ends the optimisation there (the live time budget; None: ``cfg.iterations``,
+        """Seed from ``view`` (at its pose), optimise over its window, prune. stop: asked after each iteration from the
+        ``min_iterations``-th on; True ends the optimisation there (the live time budget; None: ``cfg.iterations``,
         always: they are the most in any case)."""
         cfg = self.cfg
         t0 = time.perf_counter()
@@ -102,9 +102,6 @@ class GaussianMapper:
         loss, i = float("nan"), -1
         if len(self):
             for i in range(cfg.iterations):
-                if stop is not None and i >= min_iterations and stop():
-                    i -= 1
-                    break
                 target = window[0] if i % 2 == 0 or len(window) == 1 else window[1 + int(self.rng.integers(len(window) - 1))]
                 self._optimizer.zero_grad(set_to_none=True)
                 step_loss = view_loss(self.render(target), target, cfg)
@@ -113,6 +110,8 @@ class GaussianMapper:
                 self._optimizer.step()
                 self.drop_non_finite()
                 loss = float(step_loss.detach())
+                if stop is not None and i + 1 >= min_iterations and stop():
+                    break
             self._seed_log_scales, pruned = prune(self.gaussians, self._seed_log_scales, cfg.prune_opacity,
                                                   cfg.prune_scale_factor, self._optimizer)
         else:

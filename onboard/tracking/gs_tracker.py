@@ -124,7 +124,7 @@ def warp_loss(terms: WarpTerms, T_world_cam: torch.Tensor, view: MappingView, ga
 def track(gaussians: GaussianMap, view: MappingView, T_start: np.ndarray, warp: Optional[WarpTerms],
           cfg: TrackingConfig, backend: str = "auto", stop: Optional[Callable[[], bool]] = None) -> TrackingResult:
     """Optimise the pose of ``view`` (its image and stereo depth) from ``T_start`` against ``gaussians``. stop: asked
-    before each step once ``MIN_STEPS`` have run; True ends tracking there (the live time budget; None: never)."""
+    after each step from the ``MIN_STEPS``-th on; True ends tracking there (the live time budget; None: never)."""
     t0 = time.perf_counter()
     dtype = gaussians.means.dtype
     T0 = torch.as_tensor(T_start, dtype=dtype)
@@ -139,9 +139,6 @@ def track(gaussians: GaussianMap, view: MappingView, T_start: np.ndarray, warp: 
     best = (float("inf"), np.zeros(6))
     start_loss, coverage, since_best, iterations = float("nan"), 0.0, 0, 0
     for iterations in range(1, cfg.iterations + 1):
-        if stop is not None and iterations > MIN_STEPS and stop():
-            iterations -= 1
-            break
         optimizer.zero_grad(set_to_none=True)
         delta = torch.cat([rho, phi])
         loss = delta.sum() * 0.0
@@ -169,6 +166,8 @@ def track(gaussians: GaussianMap, view: MappingView, T_start: np.ndarray, warp: 
                 break
         loss.backward()
         optimizer.step()
+        if stop is not None and iterations >= MIN_STEPS and stop():
+            break
     seconds = time.perf_counter() - t0
     if not (use_render or use_warp) or (use_render and not use_warp and coverage < cfg.min_coverage):
         return TrackingResult(np.asarray(T_start, np.float64).copy(), False, "map does not cover the view",
