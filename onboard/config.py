@@ -233,9 +233,11 @@ class GaussianMapConfig(_Section):
                       "deterministic for a seed)")
     live: bool = Field(default=True, description="the onboard process: tracking and mapping in their own OS process "
                        "at lower priority (false: in the frame's call, offline runs)")
-    live_backlog: int = Field(default=2, ge=1, description="mapping keyframes waiting for the mapping process; "
-                              "when full the oldest is only catalogued into the keyframe database, not "
-                              "mapped (counted)")
+    live_backlog: int = Field(default=4, ge=1, description="mapping keyframes waiting for the mapping process "
+                              "(each up to 23 MB at 640x480); when full the oldest is only catalogued into the "
+                              "keyframe database, not mapped (counted). Those that start with others waiting are "
+                              "only seeded, so a backlog that a submap's writing or a burst of keyframes filled "
+                              "empties within a few keyframes")
     live_nice: int = Field(default=19, ge=0, le=19, description="the mapping process's nice value (19: below the "
                            "odometry's keyframe thread, nice 10, which it would otherwise slow into resets on a few "
                            "cores)")
@@ -258,7 +260,9 @@ class GaussianMapConfig(_Section):
                                        "budget, mapping at its end")
     live_min_mapping_iterations: int = Field(default=1, ge=1, description="mapping iterations per keyframe however "
                                              "short its budget; when tracking does not fit beside them, the "
-                                             "keyframe is mapped untracked (counted)")
+                                             "keyframe is mapped untracked (counted); none when another keyframe "
+                                             "already waits as it starts: it is then only seeded (counted), and "
+                                             "optimised in the windows of the keyframes after it")
     live_start_timeout_s: float = Field(default=120.0, gt=0, description="how long the mapping process may take to "
                                         "start (loading the models and compiling the renderer)")
 

@@ -131,3 +131,27 @@ def test_submaps_close_at_their_length_and_share_the_boundary_keyframe(scene):
     edge = last.keyframes.edge_T[1]
     np.testing.assert_allclose(edge[:3, 3], [0.04, 0, 0], atol=1e-9)
     assert closed[0].keyframes.edge_quality.tolist() == [0.0, 1.0, 1.0]
+
+
+@pytest.mark.parametrize("catalogued", [False, True])
+def test_the_next_submap_starts_within_the_live_budget(scene, catalogued):
+    """The boundary keyframe seeds the next submap at the fewest mapping iterations once its budget is spent (none
+    when it is only catalogued: the mapping is behind), not at the configured ones."""
+    slam = GaussianSlam(_cfg("submap.length_m=0.06", "mapping.iterations=30"), CAMERA, None)
+    for i in range(2):
+        assert slam.process(rendered_record(scene, pose(0.04 * i), i), TimeBudget(60.0),
+                            track_it=False).mapping_iterations == 30
+    record = rendered_record(scene, pose(0.08), 2)
+    outcome = slam.catalogue(record) if catalogued else slam.process(record, TimeBudget(1e-6), track_it=False)
+    assert outcome.closed_submap and slam.submap.submap_id == 1
+    assert [v.keyframe_id for v in slam.mapper.views] == [2]  # the next submap is seeded from the boundary keyframe
+    assert outcome.mapping_iterations == (0 if catalogued else slam.cfg.gs.live_min_mapping_iterations)
+
+
+def test_a_keyframe_starting_behind_another_is_seeded_only(scene):
+    """Another keyframe already waits: this one is seeded and joins the windows, without an iteration of its own."""
+    slam = GaussianSlam(_cfg(), CAMERA, None)
+    slam.process(rendered_record(scene, pose(0.0), 0), TimeBudget(60.0))
+    outcome = slam.process(rendered_record(scene, pose(0.05), 1), TimeBudget(60.0, lambda: True), track_it=False)
+    assert outcome.mapping_iterations == 0 and not outcome.skipped and outcome.reason == NO_TIME
+    assert [v.keyframe_id for v in slam.mapper.views] == [0, 1]

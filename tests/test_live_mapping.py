@@ -79,7 +79,8 @@ def test_a_full_backlog_maps_the_newest_and_catalogues_the_others(scene, tmp_pat
 
 
 def test_under_the_time_budget_a_burst_is_mapped_whole_at_the_fewest_iterations(scene):
-    """A keyframe waiting ends the one in work at its fewest iterations: the mapping catches up instead of dropping."""
+    """A keyframe waiting ends the one in work at its fewest iterations, and one that starts with others waiting is
+    seeded only: the mapping catches up instead of dropping."""
     cfg = _cfg("gs.live_backlog=4", "gs.live_mapping_iterations=40", "gs.live_tracking_iterations=40")
     records = [rendered_record(scene, pose(0.01 * i), i) for i in range(4)]  # rendered first: submitted at once
     mapping = LiveMapping(cfg)
@@ -93,7 +94,9 @@ def test_under_the_time_budget_a_burst_is_mapped_whole_at_the_fewest_iterations(
     assert [o.index for o in outcomes] == [0, 1, 2, 3] and status["dropped_backlog"] == 0
     fewest = cfg.gs.live_min_mapping_iterations
     iterations = [(o.index, o.mapping_iterations, o.tracking_iterations, o.reason) for o in outcomes]
-    assert all(o.mapping_iterations == fewest for o in outcomes[:3]), iterations  # each had the next waiting
+    assert outcomes[0].mapping_iterations <= fewest, iterations  # the next came while it was mapped
+    assert all(o.mapping_iterations == 0 for o in outcomes[1:3]), iterations  # others waited as each started: seeded
+    assert outcomes[3].mapping_iterations >= fewest and status["seeded_only"] >= 2, iterations
     assert status["mapping_iterations"] < 4 * 40 / 2
 
 

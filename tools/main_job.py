@@ -300,8 +300,8 @@ def _map_rows(s: dict) -> list[str]:
             f"{m['submitted']} ({kept:.0f} %; {m['dropped_backlog']} catalogued) |",
             f"| GS tracking: tracked / rejected / no time (mapped only) / skipped | {m['tracked']} / {m['rejected']} / "
             f"{m['untracked']} / {m['skipped']} |",
-            f"| iterations per mapped keyframe: mapping / tracking (mean) | {_per(m, 'mapping_iterations')} / "
-            f"{_per(m, 'tracking_iterations')} |",
+            f"| iterations per mapped keyframe: mapping / tracking (mean); seeded only (others waited) | "
+            f"{_per(m, 'mapping_iterations')} / {_per(m, 'tracking_iterations')}; {m.get('seeded_only', 0)} |",
             f"| flight folder | {stored} |"]
 
 

@@ -81,9 +81,10 @@ class GaussianMapper:
 
     def add_keyframe(self, view: MappingView, stop: Optional[Callable[[], bool]] = None,
                      min_iterations: int = 1) -> MappingStep:
-        """Seed from ``view`` (at its pose), optimise over its window, prune. stop: asked after each iteration from the
-        ``min_iterations``-th on; True ends the optimisation there (the live time budget; None: ``cfg.iterations``,
-        always: they are the most in any case)."""
+        """Seed from ``view`` (at its pose), optimise over its window, prune. stop: asked before each iteration once
+        ``min_iterations`` have run (0: before the first; the view is then only seeded and joins the windows of the
+        keyframes after it); True ends the optimisation there (the live time budget; None: ``cfg.iterations``, always:
+        they are the most in any case)."""
         cfg = self.cfg
         t0 = time.perf_counter()
         self.drop_non_finite()
@@ -99,10 +100,11 @@ class GaussianMapper:
         t1 = time.perf_counter()
         window = select_window(view, self.views, cfg.window_overlap, cfg.window_random, self.rng)
         self.views.append(view)
-        loss, i = float("nan"), -1
+        loss, done = float("nan"), 0
         if len(self):
-            for i in range(cfg.iterations):
-                target = window[0] if i % 2 == 0 or len(window) == 1 else window[1 + int(self.rng.integers(len(window) - 1))]
+            while done < cfg.iterations and not (stop is not None and done >= min_iterations and stop()):
+                target = window[0] if done % 2 == 0 or len(window) == 1 else \
+                    window[1 + int(self.rng.integers(len(window) - 1))]
                 self._optimizer.zero_grad(set_to_none=True)
                 step_loss = view_loss(self.render(target), target, cfg)
                 step_loss.backward()
@@ -110,13 +112,12 @@ class GaussianMapper:
                 self._optimizer.step()
                 self.drop_non_finite()
                 loss = float(step_loss.detach())
-                if stop is not None and i + 1 >= min_iterations and stop():
-                    break
+                done += 1
             self._seed_log_scales, pruned = prune(self.gaussians, self._seed_log_scales, cfg.prune_opacity,
                                                   cfg.prune_scale_factor, self._optimizer)
         else:
             pruned = 0
-        return MappingStep(len(new), pruned, len(self), len(window), loss, t1 - t0, time.perf_counter() - t1, i + 1)
+        return MappingStep(len(new), pruned, len(self), len(window), loss, t1 - t0, time.perf_counter() - t1, done)
 
     def _learning_rates(self) -> dict[str, float]:
         c = self.cfg

@@ -150,10 +150,13 @@ class GaussianSlam:
             KeyframeOutcome:
         """Track and map one mapping keyframe; bad input (no valid depth, NaN) gives a skipped outcome and a log line.
         budget: the live mapping's time for the whole keyframe: tracking stops at ``gs.live_tracking_share`` of it,
-        mapping at its end, each after its fewest iterations (None: the configured iterations, always). track_it
+        mapping at its end, each after its fewest iterations (mapping: none when another keyframe already waits as
+        it starts: the keyframe is then only seeded; None: the configured iterations, always). track_it
         False: mapped at the prior, untracked (reason ``NO_TIME``: the live budget had no time for tracking)."""
         track_stop = None if budget is None else budget.stop_at(self.cfg.gs.live_tracking_share)
         map_stop = None if budget is None else budget.stop_at(1.0)
+        # behind (another keyframe already waits): seeded only, optimised in the windows of the keyframes after it
+        fewest = 0 if budget is not None and budget.waiting() else self.cfg.gs.live_min_mapping_iterations
         timings: dict[str, float] = {}
         prior = self._prior(record)
         problem = self._check(record)
@@ -175,11 +178,11 @@ class GaussianSlam:
             result = track(self.mapper.gaussians, view, prior, warp, self.cfg.tracking, self.backend, track_stop)
             timings["track"] = result.seconds
             view.T_world_cam = result.T_world_cam
-        step: MappingStep = self.mapper.add_keyframe(view, map_stop, self.cfg.gs.live_min_mapping_iterations)
+        step: MappingStep = self.mapper.add_keyframe(view, map_stop, fewest)
         timings["seed"], timings["map"] = step.seed_s, step.optimise_s
         tracked = result is not None and result.accepted
         submap_id = self.submap.submap_id
-        closed, boundary_step = self._add_to_submap(record, view, tracked, timings)
+        closed, boundary_step = self._add_to_submap(record, view, tracked, timings, map_stop, fewest)
         step = boundary_step or step
         self.gaussian_counts.append((record.index, step.gaussians))
         reason = "" if result is None else result.reason
@@ -192,7 +195,8 @@ class GaussianSlam:
 
     def catalogue(self, record: KeyframeRecord) -> KeyframeOutcome:
         """A mapping keyframe the mapping had no time for: into the submap's keyframe database (for loop closure) at
-        its prior pose, neither tracked nor mapped (a skipped outcome, reason ``not mapped``)."""
+        its prior pose, neither tracked nor mapped (a skipped outcome, reason ``not mapped``); only where it closes
+        the submap does it seed the next one (without optimising: the mapping is behind)."""
         prior = self._prior(record)
         problem = self._check(record)
         if problem:
@@ -202,14 +206,16 @@ class GaussianSlam:
         view.T_world_cam = prior
         submap_id = self.submap.submap_id
         timings: dict[str, float] = {}
-        closed, _ = self._add_to_submap(record, view, False, timings)
+        closed, step = self._add_to_submap(record, view, False, timings, stop=lambda: True, fewest=0)
         return self._keep(KeyframeOutcome(record.index, record.stamp_ns, record.T_world_cam, prior, prior, False, True,
-                                          "not mapped", 0, len(self.mapper), 0, timings, 0, submap_id, closed))
+                                          "not mapped", 0, len(self.mapper), 0, timings, 0, submap_id, closed,
+                                          0 if step is None else step.iterations))
 
-    def _add_to_submap(self, record: KeyframeRecord, view: MappingView, tracked: bool,
-                       timings: dict) -> tuple[bool, Optional[MappingStep]]:
+    def _add_to_submap(self, record: KeyframeRecord, view: MappingView, tracked: bool, timings: dict,
+                       stop: Optional[Callable[[], bool]] = None, fewest: int = 0) -> tuple[bool, Optional[MappingStep]]:
         """The keyframe into the active submap's database; when that closes the submap, the next starts from it
-        (seeded afresh: its mapping step is returned). Returns (closed, that step)."""
+        (seeded afresh and mapped until ``stop``, after ``fewest`` iterations; None: the configured ones; its mapping
+        step is returned). Returns (closed, that step)."""
         self.submap.add(self._entry(record, view.T_world_cam, tracked), self._image(record))
         step = None
         closed = self.submap.length_m > self.cfg.submap.length_m
@@ -218,7 +224,7 @@ class GaussianSlam:
             boundary = (self.submap.entries[-1], self.submap.images.get(record.index))
             self._close_submap()
             self.submap.add(*boundary)  # the boundary keyframe is the first of the next submap too
-            step = self.mapper.add_keyframe(view)
+            step = self.mapper.add_keyframe(view, stop, fewest)
             timings["submap"] = time.perf_counter() - t
         f = record.features
         self._previous = _Previous(Features(f.keypoints, f.scores, f.descriptors, f.image_size), record.T_world_cam,

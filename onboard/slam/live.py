@@ -64,6 +64,7 @@ class _Counts:
         self.rejected = 0
         self.skipped = 0
         self.untracked = 0  # mapped, but its time budget held no tracking
+        self.seeded_only = 0  # mapped without an iteration of its own (another keyframe already waited)
         self.gaussians = 0
         self.last_ms = 0.0
         self.mapping_iterations = 0  # over all mapped keyframes
@@ -75,6 +76,7 @@ class _Counts:
         self.skipped += outcome.skipped
         self.rejected += outcome.rejected
         self.untracked += outcome.reason == NO_TIME
+        self.seeded_only += not outcome.skipped and outcome.mapping_iterations == 0
         self.gaussians = outcome.gaussians
         self.last_ms = seconds * 1e3
         self.mapping_iterations += outcome.mapping_iterations
