@@ -40,6 +40,17 @@ def _after(cfg, frames, n):
     return odo
 
 
+def _paced(odo, frames, rate_hz):
+    """Each frame's result, the frames fed at ``rate_hz`` (as live: background keyframes finish between them)."""
+    import time
+
+    results, t0 = [], time.perf_counter()
+    for i, f in enumerate(frames):
+        results.append(odo.process(f))
+        time.sleep(max(0.0, t0 + (i + 1) / rate_hz - time.perf_counter()))
+    return results
+
+
 def _relative_error(T_a, T_b):
     d = inverse(T_a) @ T_b
     return float(np.linalg.norm(d[:3, 3])), rotation_angle_deg(d[:3, :3])
@@ -51,7 +62,7 @@ def test_poses_follow_ground_truth_with_keyframes_along_the_way(indoor_frames, k
     cfg = _indoor(40, f"odometry.klt_window_px={klt_window}", f"features.detect_scale={detect_scale}")
     odo = StereoOdometry(cfg, initial_pose=frames[0].T_world_cam)
     assert odo.klt.params["winSize"] == (klt_window, klt_window)
-    results = [odo.process(f) for f in frames]
+    results = _paced(odo, frames, cfg.rig.rate_hz)
     odo.close()
     # every keyframe after the first (adopted or dropped as too old) is counted under the reason it was made for
     assert sum(odo.stats.keyframe_reasons.values()) == odo.stats.keyframes - 1 + odo.stats.keyframes_dropped
@@ -124,11 +135,11 @@ class _SlowExtractor:
     """ALIKED that takes ``delay`` s more, or fails (``fail``) after its first call: keyframes built in the background
     stay unfinished for a while, or never come."""
 
-    def __init__(self, cfg, delay=0.0, fail=False):
+    def __init__(self, cfg, delay=0.0, fail=False, delay_first=False):
         from onboard.frontend.features import AlikedExtractor
 
         self.inner = AlikedExtractor(cfg.features)
-        self.delay, self.fail, self.calls = delay, fail, 0
+        self.delay, self.fail, self.delay_first, self.calls = delay, fail, delay_first, 0
 
     def extract(self, image, **kw):
         import time
@@ -136,20 +147,38 @@ class _SlowExtractor:
         self.calls += 1
         if self.fail and self.calls > 1:
             raise RuntimeError("injected: no keyframe")
-        time.sleep(self.delay if self.calls > 1 else 0.0)
+        time.sleep(self.delay if self.calls > 1 or self.delay_first else 0.0)
         return self.inner.extract(image, **kw)
+
+
+def test_the_first_frame_is_posed_at_once_and_its_learned_keyframe_comes_from_the_background(indoor_frames):
+    """Live (async keyframes) the first frame does not wait for ALIKED (here 1 s): a keyframe of its corners, their
+    stereo search started from the dense depth, poses it and the next frames, and the learned keyframe follows."""
+    _, frames = indoor_frames
+    cfg = _indoor(40)
+    extractor = _SlowExtractor(cfg, delay=1.0, delay_first=True)
+    odo = StereoOdometry(cfg, extractor=extractor, initial_pose=frames[0].T_world_cam)
+    results = _paced(odo, frames[:30], cfg.rig.rate_hz)  # the background keyframe is ready within the run
+    odo.close()
+    assert results[0].method == "init" and results[0].inliers >= 50
+    assert max(r.latency_s for r in results) < 0.5  # no frame waited for the 1 s extraction
+    assert all(r.method == "klt" and r.quality > 0 and r.reset_counter == 0 for r in results[1:])
+    assert extractor.calls >= 1 and odo.stats.keyframes >= 1, "the learned keyframe was built and adopted"
+    errors = [_relative_error(f.T_world_cam, r.T_world_cam)[0] for f, r in zip(frames, results)]
+    assert max(errors) < 0.05
 
 
 def test_a_keyframe_that_takes_seconds_never_delays_a_frames_pose(indoor_frames):
     _, frames = indoor_frames
     cfg = _indoor(40, "odometry.max_rotation_deg=0.5")  # a keyframe due within a few frames
-    odo = StereoOdometry(cfg, extractor=_SlowExtractor(cfg, delay=2.0), initial_pose=frames[0].T_world_cam)
+    odo = StereoOdometry(cfg, extractor=_SlowExtractor(cfg, delay=2.0, delay_first=True),
+                         initial_pose=frames[0].T_world_cam)
     results = [odo.process(f) for f in frames]
     odo.close()
-    started = [r for r in results[1:] if r.is_keyframe]
-    assert started and all(r.method == "klt" for r in started), "a keyframe was started in the background"
+    assert results[0].is_keyframe and all(r.method == "klt" for r in results[1:]), \
+        "the first keyframe was started in the background"
     # every frame's pose came from the tracker at once (ALIKED alone now takes 2 s)
-    assert max(r.latency_s for r in results[1:]) < 0.3
+    assert max(r.latency_s for r in results) < 0.3
     assert all(r.quality > 0 and r.reset_counter == 0 for r in results)
     errors = [_relative_error(f.T_world_cam, r.T_world_cam)[0] for f, r in zip(frames, results)]
     assert max(errors) < 0.05
@@ -157,14 +186,18 @@ def test_a_keyframe_that_takes_seconds_never_delays_a_frames_pose(indoor_frames)
 
 def test_the_frame_rate_tracker_alone_keeps_tracking_with_corners_and_sparse_stereo():
     # 6 s of the drone flight at 320x240 where no keyframe after the first ever comes (the extractor fails): the
-    # frames are posed by KLT on the first keyframe's points and on the corners the tracker adds
+    # frames are posed by KLT on the first keyframe's corners (or its learned keyframe's points) and on the corners
+    # the tracker adds
     cfg = _indoor(120)
     frames = list(StereoSimulator(cfg))
     extractor = _SlowExtractor(cfg, fail=True)
     odo = StereoOdometry(cfg, extractor=extractor, initial_pose=frames[0].T_world_cam)
     results = [odo.process(f) for f in frames]
     odo.close()
-    assert odo.stats.keyframes == 1 and extractor.calls > 2, "keyframes were asked for and never came"
+    # only the first (from the background) may have come: frames come faster than the rig's rate here, so it may
+    # also have been dropped as built too long ago
+    assert odo.stats.keyframes + odo.stats.keyframes_dropped <= 1 and extractor.calls > 2, \
+        "keyframes were asked for and never came"
     assert odo.stats.stage_s.get("corners", 0) > 0, "the tracker added corners"
     assert all(r.method in ("init", "klt") and r.reset_counter == 0 for r in results)
     path = sum(np.linalg.norm(a.T_world_cam[:3, 3] - b.T_world_cam[:3, 3]) for a, b in zip(frames, frames[1:]))

@@ -17,7 +17,11 @@ Two ways to make keyframes:
   network. The frame's KLT pose goes out at once and the keyframe (ALIKED, dense depth; posed by
   LightGlue + PnP against the previous keyframe when the tracker's pose was weak and that is strong
   and agrees, else at the tracker's pose) is built in a background thread at lower priority; frames
-  keep tracking the old keyframe until it is ready. When the tracked
+  keep tracking the old keyframe until it is ready. The first frame too: a keyframe of its corners
+  (their stereo search started from the dense depth) poses it at once and its learned keyframe comes
+  from the background (built in the frame path, its 0.3 s let the next frames go: urban at 10 Hz the
+  first frame posed after it came past ``max_untracked_s``, a reset that could repeat a dozen times).
+  When the tracked
   points thin out (under ``tracker_min_points``) Shi-Tomasi corners with a sparse stereo depth
   (``sparse_stereo.py``, about a millisecond) are added to the keyframe's points; when even then
   KLT keeps fewer than that with a weak pose (the image shears too much for its window, as on a
@@ -294,7 +298,12 @@ class StereoOdometry:
         gray = to_gray(frame.left)
         self.stats.frames += 1
         if self._keyframe is None:
-            self._make_keyframe(frame, gray, self.initial_pose)
+            if self.cfg.odometry.async_keyframes:  # not waiting for the networks: the next frames come meanwhile
+                # the dense stereo depth (tens of ms) starts each corner's stereo search: no tracked points to
+                # start it from
+                self._anchor_at_corners(frame, gray, self.initial_pose, None, "init", self._depth(frame))
+            else:
+                self._make_keyframe(frame, gray, self.initial_pose)
             return self._result(frame, self.initial_pose, 1.0, "init", True, len(self._keyframe.points), start)
         self._adopt_background_keyframe(wait=False)
         kf = self._keyframe
@@ -587,10 +596,10 @@ class StereoOdometry:
         return int((self._track.ids < len(self._keyframe.uv)).sum())
 
     def _add_corners(self, frame: StereoFrame, gray: np.ndarray, T_kf_cur: np.ndarray,
-                     depth_hint_m: Optional[float] = None) -> None:
+                     depth_hint_m: Optional[float] = None, dense_depth: Optional[np.ndarray] = None) -> None:
         """Shi-Tomasi corners of this frame away from the tracked points, with a sparse stereo depth (searched from the
-        tracked points' median depth, else ``depth_hint_m``), added to the keyframe's points (moved into its frame
-        by ``T_kf_cur``) and to the tracks."""
+        tracked points' median depth, else ``depth_hint_m``; from each corner's own in ``dense_depth`` (H, W) m where
+        given), added to the keyframe's points (moved into its frame by ``T_kf_cur``) and to the tracks."""
         o = self.cfg.odometry
         kf, track = self._keyframe, self._track
         mask = np.full(gray.shape, 255, np.uint8)
@@ -601,9 +610,12 @@ class StereoOdometry:
         if corners is None:
             return
         uv = corners.reshape(-1, 2).astype(np.float32)
+        guess = self._median_disparity(T_kf_cur, depth_hint_m)
+        if dense_depth is not None:  # each corner's search starts at its dense disparity
+            d = _depth_at(dense_depth, uv)
+            guess = np.where(d > 0, self.intrinsics.fx * self._calibration.baseline_m / np.maximum(d, 1e-6), guess)
         depth = sparse_stereo_depth(gray, to_gray(frame.right), uv, self._calibration,
-                                    self.cfg.odometry.max_point_depth_m,
-                                    self._median_disparity(T_kf_cur, depth_hint_m), self.stereo_klt)
+                                    self.cfg.odometry.max_point_depth_m, guess, self.stereo_klt)
         keep = depth > 0
         if not keep.any():
             return
@@ -676,19 +688,28 @@ class StereoOdometry:
         self.reset_counter += lost
         self._generation += 1  # a keyframe still being built belongs to the chain given up
         previous = self._keyframe
-        depth_hint = float(np.median(previous.points[:, 2])) if len(previous.points) else None
-        self._keyframe = _Keyframe(gray, guess, None, previous.features.select(np.zeros(0, int)), np.zeros((0, 3)),
-                                   np.zeros((0, 2)))
-        self._track = _Track(gray, np.zeros(0, int), np.zeros((0, 2), np.float32))
-        self._orb_points = None
-        self._timed("corners", self._add_corners, frame, gray, np.eye(4), depth_hint)
-        if self.orb is not None:
-            self._timed("orb", self._start_orb_mode, frame, gray, np.eye(4))
-        self._background = None
-        self._start_background_keyframe(frame, gray, self._keyframe, guess, "lost")
+        self._anchor_at_corners(frame, gray, guess,
+                                float(np.median(previous.points[:, 2])) if len(previous.points) else None, "lost")
         if lost:
             return self._result(frame, guess, -1.0, "lost", True, 0, start)
         return self._result(frame, guess, 0.0, "untracked", True, 0, start)
+
+    def _anchor_at_corners(self, frame: StereoFrame, gray: np.ndarray, T_world_cam: np.ndarray,
+                           depth_hint_m: Optional[float], reason: str, depth: Optional[np.ndarray] = None) -> None:
+        """A keyframe at ``T_world_cam`` of this frame's corners (and ORB points, but at the start: ``reason`` "init")
+        with sparse stereo depth (searched from ``depth_hint_m``, or for each corner from the dense ``depth`` where
+        given), its learned keyframe started in the background: tens of milliseconds, where the learned one takes
+        hundreds (ALIKED and dense depth), while the next frames come and would go unposed."""
+        no_keypoints = Features(np.zeros((0, 2), np.float32), np.zeros(0, np.float32), np.zeros((0, 0), np.float32),
+                                (gray.shape[1], gray.shape[0]))  # corners only: nothing for LightGlue
+        self._keyframe = _Keyframe(gray, T_world_cam, None, no_keypoints, np.zeros((0, 3)), np.zeros((0, 2)))
+        self._track = _Track(gray, np.zeros(0, int), np.zeros((0, 2), np.float32))
+        self._orb_points = None
+        self._timed("corners", self._add_corners, frame, gray, np.eye(4), depth_hint_m, depth)
+        if self.orb is not None and reason != "init":  # at the start KLT goes first (ORB costs ~35 ms a frame)
+            self._timed("orb", self._start_orb_mode, frame, gray, np.eye(4))
+        self._background = None
+        self._start_background_keyframe(frame, gray, self._keyframe, T_world_cam, reason)
 
     def _result(self, frame: StereoFrame, T_world_cam: np.ndarray, quality: float, method: str,
                 is_keyframe: bool, inliers: int, start: float, tracked: Optional[int] = None) -> OdometryResult:

@@ -15,20 +15,22 @@ from ..geometry.camera import StereoCalibration
 
 
 def sparse_stereo_depth(left: np.ndarray, right: np.ndarray, uv: np.ndarray, calibration: StereoCalibration,
-                        max_depth_m: float, guess_disparity_px: float = 0.0, tracker: KltTracker | None = None,
+                        max_depth_m: float, guess_disparity_px: float | np.ndarray = 0.0,
+                        tracker: KltTracker | None = None,
                         max_row_error_px: float = 1.0, min_disparity_px: float = 0.5) -> np.ndarray:
     """left, right: rectified (H, W) gray uint8; uv: (N, 2) left pixels -> (N,) float32 depth in meters, 0 where no
     match was found, off the row, the disparity under ``min_disparity_px`` or the depth over ``max_depth_m``.
 
-    guess_disparity_px: where the search starts (e.g. the median disparity of points already tracked); the pyramid
-    reaches a few tens of pixels around it. tracker: the KLT to use (default: an 11 px window, 10 steps a level).
+    guess_disparity_px: where the search starts, one for all or (N,) one per pixel (e.g. the median disparity of
+    points already tracked, or a dense depth's); the pyramid reaches a few tens of pixels around it. tracker: the KLT to use (default: an 11 px window, 10 steps a level).
     """
     uv = np.asarray(uv, dtype=np.float32).reshape(-1, 2)
     depth = np.zeros(len(uv), np.float32)
     if len(uv) == 0:
         return depth
     tracker = tracker or KltTracker(**STEREO_KLT)
-    start = uv - np.array([guess_disparity_px, 0.0], np.float32)
+    guess = np.broadcast_to(np.asarray(guess_disparity_px, np.float32), (len(uv),))
+    start = uv - np.stack([guess, np.zeros_like(guess)], axis=1)
     tracks = tracker.track(left, uv, right, start)
     ok = tracks.ok.copy()
     disparity = np.where(ok, uv[:, 0] - tracks.uv[:, 0], 0.0)
