@@ -301,7 +301,9 @@ class StereoOdometry:
             if self.cfg.odometry.async_keyframes:  # not waiting for the networks: the next frames come meanwhile
                 # the dense stereo depth (tens of ms) starts each corner's stereo search: no tracked points to
                 # start it from
-                self._anchor_at_corners(frame, gray, self.initial_pose, None, "init", self._depth(frame))
+                # (KLT first: ORB, ~35 ms a frame, only if KLT is weak)
+                self._anchor_at_corners(frame, gray, self.initial_pose, None, "init", orb=False,
+                                        depth=self._depth(frame))
             else:
                 self._make_keyframe(frame, gray, self.initial_pose)
             return self._result(frame, self.initial_pose, 1.0, "init", True, len(self._keyframe.points), start)
@@ -689,24 +691,26 @@ class StereoOdometry:
         self._generation += 1  # a keyframe still being built belongs to the chain given up
         previous = self._keyframe
         self._anchor_at_corners(frame, gray, guess,
-                                float(np.median(previous.points[:, 2])) if len(previous.points) else None, "lost")
+                                float(np.median(previous.points[:, 2])) if len(previous.points) else None, "lost",
+                                orb=True)
         if lost:
             return self._result(frame, guess, -1.0, "lost", True, 0, start)
         return self._result(frame, guess, 0.0, "untracked", True, 0, start)
 
     def _anchor_at_corners(self, frame: StereoFrame, gray: np.ndarray, T_world_cam: np.ndarray,
-                           depth_hint_m: Optional[float], reason: str, depth: Optional[np.ndarray] = None) -> None:
-        """A keyframe at ``T_world_cam`` of this frame's corners (and ORB points, but at the start: ``reason`` "init")
-        with sparse stereo depth (searched from ``depth_hint_m``, or for each corner from the dense ``depth`` where
-        given), its learned keyframe started in the background: tens of milliseconds, where the learned one takes
-        hundreds (ALIKED and dense depth), while the next frames come and would go unposed."""
+                           depth_hint_m: Optional[float], reason: str, orb: bool,
+                           depth: Optional[np.ndarray] = None) -> None:
+        """A keyframe at ``T_world_cam`` of this frame's corners (and ORB points, with ``orb``) with sparse stereo
+        depth (searched from ``depth_hint_m``, or for each corner from the dense ``depth`` where given), its learned
+        keyframe started in the background: tens of milliseconds, where the learned one takes hundreds (ALIKED and
+        dense depth), while the next frames come and would go unposed."""
         no_keypoints = Features(np.zeros((0, 2), np.float32), np.zeros(0, np.float32), np.zeros((0, 0), np.float32),
                                 (gray.shape[1], gray.shape[0]))  # corners only: nothing for LightGlue
         self._keyframe = _Keyframe(gray, T_world_cam, None, no_keypoints, np.zeros((0, 3)), np.zeros((0, 2)))
         self._track = _Track(gray, np.zeros(0, int), np.zeros((0, 2), np.float32))
         self._orb_points = None
         self._timed("corners", self._add_corners, frame, gray, np.eye(4), depth_hint_m, depth)
-        if self.orb is not None and reason != "init":  # at the start KLT goes first (ORB costs ~35 ms a frame)
+        if orb and self.orb is not None:
             self._timed("orb", self._start_orb_mode, frame, gray, np.eye(4))
         self._background = None
         self._start_background_keyframe(frame, gray, self._keyframe, T_world_cam, reason)

@@ -22,7 +22,8 @@ def sparse_stereo_depth(left: np.ndarray, right: np.ndarray, uv: np.ndarray, cal
     match was found, off the row, the disparity under ``min_disparity_px`` or the depth over ``max_depth_m``.
 
     guess_disparity_px: where the search starts, one for all or (N,) one per pixel (e.g. the median disparity of
-    points already tracked, or a dense depth's); the pyramid reaches a few tens of pixels around it. tracker: the KLT to use (default: an 11 px window, 10 steps a level).
+    points already tracked, or a dense depth's); the pyramid reaches a few tens of pixels around it. tracker: the
+    KLT to use (default: an 11 px window, 10 steps a level).
     """
     uv = np.asarray(uv, dtype=np.float32).reshape(-1, 2)
     depth = np.zeros(len(uv), np.float32)

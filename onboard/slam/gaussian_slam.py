@@ -206,13 +206,13 @@ class GaussianSlam:
         view.T_world_cam = prior
         submap_id = self.submap.submap_id
         timings: dict[str, float] = {}
-        closed, step = self._add_to_submap(record, view, False, timings, stop=lambda: True, fewest=0)
+        closed, _ = self._add_to_submap(record, view, False, timings, stop=lambda: True, fewest=0)
         return self._keep(KeyframeOutcome(record.index, record.stamp_ns, record.T_world_cam, prior, prior, False, True,
-                                          "not mapped", 0, len(self.mapper), 0, timings, 0, submap_id, closed,
-                                          0 if step is None else step.iterations))
+                                          "not mapped", 0, len(self.mapper), 0, timings, 0, submap_id, closed))
 
     def _add_to_submap(self, record: KeyframeRecord, view: MappingView, tracked: bool, timings: dict,
-                       stop: Optional[Callable[[], bool]] = None, fewest: int = 0) -> tuple[bool, Optional[MappingStep]]:
+                       stop: Optional[Callable[[], bool]] = None,
+                       fewest: int = 0) -> tuple[bool, Optional[MappingStep]]:
         """The keyframe into the active submap's database; when that closes the submap, the next starts from it
         (seeded afresh and mapped until ``stop``, after ``fewest`` iterations; None: the configured ones; its mapping
         step is returned). Returns (closed, that step)."""
