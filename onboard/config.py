@@ -182,6 +182,11 @@ class TrackingConfig(_Section):
     warp_depth_agreement: float = Field(default=0.1, ge=0, description="keypoints whose rendered depth differs from "
                                         "their keyframe's stereo depth by more than this share are masked out (the "
                                         "map is blurred across depth edges, where keypoints lie); 0: off")
+    warp_lift: Literal["stereo", "rendered"] = Field(default="stereo", description="L_warp lifts the previous "
+                                                     "keyframe's keypoints with their own stereo depth or with the "
+                                                     "map's rendered depth (the paper's; the map blurs depth at the "
+                                                     "edges where keypoints lie: in line, keyframe ATE +38 / +13 % "
+                                                     "against +25 / -1 % indoor / urban)")
     min_coverage: float = Field(default=0.2, ge=0, le=1, description="less of the view under the silhouette mask: "
                                 "the map cannot track this keyframe (rejected)")
     patience: int = Field(default=8, ge=1, description="early stop after this many steps without a 0.1 % better loss")

@@ -1,6 +1,6 @@
 """Gaussian-splatting tracking: a pose 5 cm / 2 degrees off converges on a known map with the render loss alone,
 the warp loss alone and both; a stop ends it after its fewest steps; a rejected result keeps the start pose; keypoints whose rendered depth disagrees with
-the stereo depth are left out of the warp loss."""
+the stereo depth are left out of the warp loss; keypoints lifted with their own stereo points (no render)."""
 import numpy as np
 import pytest
 import torch
@@ -111,3 +111,16 @@ def test_keypoints_whose_rendered_depth_disagrees_with_stereo_are_masked(scene):
     np.testing.assert_allclose(kept.uv_match.numpy(), keypoints[10:], atol=1e-4)
     assert len(warp_terms(*args, TrackingConfig(warp_depth_agreement=0.0), stereo_depth_prev=stereo)) == 40
     assert len(warp_terms(*args, TrackingConfig())) == 40  # without stereo depth: nothing to compare with
+
+
+def test_keypoints_lifted_with_their_own_stereo_points_need_no_render(scene):
+    rng = np.random.default_rng(3)
+    keypoints = rng.uniform(0, [CAMERA.width - 1, CAMERA.height - 1], (20, 2))
+    points_cam = CAMERA.unproject(keypoints, rng.uniform(1.0, 5.0, 20))
+    points_cam[:5] = CAMERA.unproject(keypoints[:5], np.full(5, 40.0))  # beyond max_keypoint_depth_m (30 m)
+    desc = np.zeros((20, 8), np.float32)
+    terms = warp_terms(None, TRUE, keypoints, desc, keypoints, None, CAMERA, 1.0, TrackingConfig(),
+                       stereo_points_prev=points_cam)
+    assert len(terms) == 15
+    np.testing.assert_allclose(terms.points_world.numpy(), transform_points(TRUE, points_cam[5:]), atol=1e-5)
+    np.testing.assert_allclose(terms.uv_match.numpy(), keypoints[5:], atol=1e-4)

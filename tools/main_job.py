@@ -240,7 +240,7 @@ def fly_flight(cfg: Config, config_path: str, overrides: list[str], log: Path, o
         "keyframes_per_s": sum(r["keyframe"] for r in records) / duration_s if duration_s else None,
         "degraded_statuses": sum(bool(s.get("degraded")) for s in read_flight_log(out / "onboard.mcap")["/slam/status"]),
         "mapping": final.get("mapping"),
-        "flight": _flight_summary(out / "flight"),
+        "flight": _flight_summary(out / "flight", log),
         "wall_s": time.perf_counter() - t0,
         "report": str(paths["markdown"]),
         "plot": str(paths["plot"]),
@@ -263,8 +263,9 @@ def run_main_job(cfg: Config, config_path: str, overrides: list[str], out: Path,
     return summary
 
 
-def _flight_summary(flight_dir: Path) -> Optional[dict]:
-    """The flight folder the onboard process wrote, every submap validated (None when there is none)."""
+def _flight_summary(flight_dir: Path, log: Path) -> Optional[dict]:
+    """The flight folder the onboard process wrote, every submap validated, with its mapping keyframes' ATE against
+    the ground truth of the flight's ``log`` (None when there is no folder)."""
     from onboard.submap.format import FlightFormatError, read_flight, validate_flight
 
     if not (flight_dir / "flight.json").exists():
@@ -277,7 +278,26 @@ def _flight_summary(flight_dir: Path) -> Optional[dict]:
     return {"dir": str(flight_dir), "complete": bool(flight.get("complete")),
             "submaps": [{"id": m.submap_id, "keyframes": len(m.keyframes), "gaussians": len(m.gaussians),
                          "images": len(m.images), "length_m": round(m.length_m, 2)} for m in submaps],
-            "mb": round(sum(e["bytes"] for e in flight["submaps"]) / 1e6, 2)}
+            "mb": round(sum(e["bytes"] for e in flight["submaps"]) / 1e6, 2),
+            "keyframe_ate_m": keyframe_ate([m.keyframes for m in submaps], read_ground_truth(log))}
+
+
+def keyframe_ate(databases: list, ground_truth: tuple[np.ndarray, np.ndarray]) -> Optional[dict]:
+    """ATE RMSE (SE(3)-aligned, m) of the mapping keyframes of a flight's keyframe databases (a boundary keyframe
+    shared by two submaps counted once): ``odometry``, their odometry poses, against ``kept``, the poses the map's
+    tracking kept (what corrected the poses sent), in one flight; ground_truth: (stamps_ns, (N, 4, 4) T_world_cam).
+    None with fewer than three keyframes."""
+    from offboard.evaluation.trajectory_metrics import associate_and_align, ate
+
+    stamps = np.concatenate([db.stamps_ns for db in databases]) if databases else np.zeros(0, np.int64)
+    if len(np.unique(stamps)) < 3:
+        return None
+    stamps, first = np.unique(stamps, return_index=True)
+    out = {"keyframes": len(stamps)}
+    for name, attr in (("odometry", "T_odometry"), ("kept", "T_world_cam")):
+        poses = np.concatenate([getattr(db, attr) for db in databases])[first]
+        out[name] = ate(associate_and_align((stamps, poses), ground_truth))["rmse"]
+    return out
 
 
 def _per(m: dict, key: str) -> str:
@@ -302,7 +322,13 @@ def _map_rows(s: dict) -> list[str]:
             f"{m['untracked']} / {m['skipped']} |",
             f"| iterations per mapped keyframe: mapping / tracking (mean); seeded only (others waited) | "
             f"{_per(m, 'mapping_iterations')} / {_per(m, 'tracking_iterations')}; {m.get('seeded_only', 0)} |",
-            f"| flight folder | {stored} |"]
+            f"| flight folder | {stored} |",
+            f"| mapping keyframes' ATE: odometry alone -> kept (tracked on the map) | {_keyframe_ate(f)} |"]
+
+
+def _keyframe_ate(flight: dict) -> str:
+    k = flight.get("keyframe_ate_m")
+    return "n/a" if not k else f"{k['odometry']:.4f} -> {k['kept']:.4f} m ({k['keyframes']} keyframes)"
 
 
 def format_main_summary(s: dict) -> str:

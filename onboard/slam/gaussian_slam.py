@@ -5,7 +5,7 @@ For each mapping keyframe (a :class:`KeyframeRecord` with its odometry pose):
 1. the prior: the previous mapping keyframe's tracked pose moved by the odometry's motion since it (the first
    keyframe: its odometry pose, which fixes the map's world frame to the odometry's);
 2. the warp terms: LightGlue matches of its ALIKED keypoints to the previous mapping keyframe's, those keypoints
-   lifted with the map's depth rendered at the previous pose;
+   lifted with their stereo depth (``tracking.warp_lift``; or with the map's depth rendered at the previous pose);
 3. tracking (``onboard.tracking.gs_tracker``) from the prior; a rejected result leaves the prior;
 4. mapping (``onboard.mapping.mapper``) at the pose kept.
 
@@ -104,6 +104,7 @@ class _Previous:
     T_world_cam: np.ndarray
     view: MappingView
     reset_counter: int
+    points_cam: np.ndarray  # (N, 3) its keypoints' stereo points, its camera frame
 
 
 class _ActiveSubmap:
@@ -228,7 +229,7 @@ class GaussianSlam:
             timings["submap"] = time.perf_counter() - t
         f = record.features
         self._previous = _Previous(Features(f.keypoints, f.scores, f.descriptors, f.image_size), record.T_world_cam,
-                                   view.T_world_cam, view, record.reset_counter)
+                                   view.T_world_cam, view, record.reset_counter, record.points_cam)
         return closed, step
 
     # -- submaps ------------------------------------------------------------------------------
@@ -283,7 +284,8 @@ class GaussianSlam:
         return p.T_world_cam @ inverse(p.T_odometry) @ record.T_world_cam
 
     def _warp_terms(self, record: KeyframeRecord, view: MappingView) -> Optional[WarpTerms]:
-        """LightGlue matches to the previous mapping keyframe, its keypoints lifted with the map's rendered depth."""
+        """LightGlue matches to the previous mapping keyframe, its keypoints lifted with the map's rendered depth (or
+        their own stereo depth: ``tracking.warp_lift``)."""
         if self.matcher is None or not self.cfg.tracking.warp_loss:
             return None
         prev = self._previous
@@ -292,10 +294,14 @@ class GaussianSlam:
         m = self.matcher.match(prev.record_features, record.features)
         if len(m.index0) == 0:
             return None
-        with torch.no_grad():
-            out = self.mapper.render(prev.view)
+        stereo = self.cfg.tracking.warp_lift == "stereo"
+        out = None
+        if not stereo:
+            with torch.no_grad():
+                out = self.mapper.render(prev.view)
         f = prev.record_features
         return warp_terms(out, prev.T_world_cam, f.keypoints[m.index0], f.descriptors[m.index0],
                           record.features.keypoints[m.index1], record.features.descriptor_map, view.camera,
                           view.camera.width / self.intrinsics.width, self.cfg.tracking, self.mapper.gaussians.means.dtype,
-                          prev.view.depth.numpy())
+                          prev.view.depth.numpy(),
+                          prev.points_cam[m.index0] if stereo else None)

@@ -6,10 +6,11 @@ Adam on a (6,) tangent perturbation of the starting pose (the renderer's ``pose_
 - ``L_render = lambda_color * L1(color) + lambda_depth * L1(depth)`` over the pixels whose rendered silhouette is
   over ``silhouette_threshold`` (depth where the stereo depth is valid, too);
 - ``L_warp = L_FP + gamma * L_FM`` over the LightGlue matches to the previous mapping keyframe: its keypoints lifted
-  with the map's rendered depth at its pose, projected into the current pose; L_FP the mean pixel distance (render
-  scale) to their matches, L_FM the mean L1 difference of the current keyframe's descriptor map at the projected
-  point and the previous keypoint's descriptor; keypoints farther than ``max_keypoint_depth_m``, or whose rendered
-  depth disagrees with the previous keyframe's stereo depth by more than ``warp_depth_agreement``, masked out;
+  with their own stereo depth (``warp_lift: rendered``, the paper's: with the map's rendered depth at its pose),
+  projected into the current pose; L_FP the mean pixel distance (render scale) to their matches, L_FM the mean L1
+  difference of the current keyframe's descriptor map at the projected point and the previous keypoint's
+  descriptor; keypoints farther than ``max_keypoint_depth_m`` masked out, and with the rendered lift those whose
+  rendered depth disagrees with the previous keyframe's stereo depth by more than ``warp_depth_agreement``;
 - ``L = L_render + alpha * L_warp``.
 
 Up to ``iterations`` steps, stopped early after ``patience`` steps without a 0.1 % lower loss; the lowest-loss pose is
@@ -74,17 +75,26 @@ class TrackingResult:
     seconds: float
 
 
-def warp_terms(rendered_prev: RenderOutput, T_world_prev: np.ndarray, keypoints_prev: np.ndarray,
+def warp_terms(rendered_prev: Optional[RenderOutput], T_world_prev: np.ndarray, keypoints_prev: np.ndarray,
                desc_prev: np.ndarray, keypoints_cur: np.ndarray, descriptor_map: Optional[DescriptorMap],
                camera: PinholeIntrinsics, pixel_scale: float, cfg: TrackingConfig,
-               dtype: torch.dtype = torch.float32, stereo_depth_prev: Optional[np.ndarray] = None
-               ) -> Optional[WarpTerms]:
+               dtype: torch.dtype = torch.float32, stereo_depth_prev: Optional[np.ndarray] = None,
+               stereo_points_prev: Optional[np.ndarray] = None) -> Optional[WarpTerms]:
     """The warp terms of M matched keypoints: keypoints_prev (M, 2) full-resolution pixels of the previous view, lifted
     with its rendered depth (``rendered_prev``, at ``camera`` = render scale, from ``T_world_prev``), desc_prev (M, D)
     their descriptors, keypoints_cur (M, 2) their matches in the current view (full resolution); matches under the
     silhouette threshold, without rendered depth, farther than ``max_keypoint_depth_m`` or, where
     ``stereo_depth_prev`` (h, w) of the previous view (render scale, 0: invalid) is valid, off it by more than
-    ``warp_depth_agreement`` of it are dropped (None: none left)."""
+    ``warp_depth_agreement`` of it are dropped (None: none left). stereo_points_prev (M, 3): the keypoints' own
+    stereo points in the previous camera frame (``tracking.warp_lift: stereo``): lifted with those instead (no render
+    needed), and only the depth bound applies."""
+    if stereo_points_prev is not None:
+        cam = np.asarray(stereo_points_prev, np.float64)
+        keep = (cam[:, 2] > 0) & (cam[:, 2] < cfg.max_keypoint_depth_m)
+        if not keep.any():
+            return None
+        return _terms(transform_points(T_world_prev, cam[keep]), keypoints_cur, desc_prev, keep, descriptor_map,
+                      pixel_scale, dtype)
     uv_prev = (np.asarray(keypoints_prev, np.float64) + 0.5) * pixel_scale - 0.5
     u = np.clip(np.rint(uv_prev[:, 0]).astype(int), 0, camera.width - 1)
     v = np.clip(np.rint(uv_prev[:, 1]).astype(int), 0, camera.height - 1)
@@ -97,8 +107,14 @@ def warp_terms(rendered_prev: RenderOutput, T_world_prev: np.ndarray, keypoints_
     if not keep.any():
         return None
     points = transform_points(T_world_prev, camera.unproject(uv_prev[keep], depth[keep]))
+    return _terms(points, keypoints_cur, desc_prev, keep, descriptor_map, pixel_scale, dtype)
+
+
+def _terms(points_world: np.ndarray, keypoints_cur: np.ndarray, desc_prev: np.ndarray, keep: np.ndarray,
+           descriptor_map: Optional[DescriptorMap], pixel_scale: float, dtype: torch.dtype) -> WarpTerms:
+    """The warp terms of the ``keep`` matches, their previous keypoints lifted to points_world (K, 3)."""
     uv_cur = (np.asarray(keypoints_cur, np.float64)[keep] + 0.5) * pixel_scale - 0.5
-    return WarpTerms(torch.as_tensor(points, dtype=dtype), torch.as_tensor(uv_cur, dtype=dtype),
+    return WarpTerms(torch.as_tensor(points_world, dtype=dtype), torch.as_tensor(uv_cur, dtype=dtype),
                      torch.as_tensor(np.asarray(desc_prev)[keep], dtype=dtype), descriptor_map, pixel_scale)
 
 

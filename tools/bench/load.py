@@ -84,10 +84,12 @@ def _mapped_pct(s: dict) -> float:
     return 100.0 * m["processed"] / m["submitted"] if m["submitted"] else 0.0
 
 
-def _mapping_line(m: dict) -> str:
-    mapped = m["processed"]
+def _mapping_line(s: dict) -> str:
+    m, mapped = s["mapping"], s["mapping"]["processed"]
+    k = (s.get("flight") or {}).get("keyframe_ate_m")
+    kept = f"; their ATE odometry -> kept {k['odometry']:.4f} -> {k['kept']:.4f} m" if k else ""
     return (f", mapped {mapped}/{m['submitted']} mapping keyframes ({m.get('seeded_only', 0)} seeded only, "
-            f"{m['mapping_iterations'] / max(mapped, 1):.1f} mapping iterations each on average)")
+            f"{m['mapping_iterations'] / max(mapped, 1):.1f} mapping iterations each on average{kept})")
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -111,7 +113,7 @@ def main(argv: list[str] | None = None) -> None:
                   f"{s['longest_gap_ms']:.0f} ms, {s['gaps_over_300ms']} gaps > 300 ms, {acc}, resets {s['resets']}, "
                   f"age p99 {s['pose_age_ms']['p99']:.0f} ms, withheld {s['withheld_stale']}, dropped "
                   f"{s['frames_dropped']}, degraded statuses {s['degraded_statuses']}"
-                  + (_mapping_line(s['mapping']) if s.get("mapping") else ", map off"), flush=True)
+                  + (_mapping_line(s) if s.get("mapping") else ", map off"), flush=True)
         rows.append((name, flight, int(competitors), _row(runs, flight)))
         (REPO / "runs" / "bench_load" / f"{name}.json").write_text(json.dumps(runs, indent=2) + "\n")
     print(f"\nworst of {a.runs} runs per row\n")
