@@ -284,8 +284,8 @@ class GaussianSlam:
         return p.T_world_cam @ inverse(p.T_odometry) @ record.T_world_cam
 
     def _warp_terms(self, record: KeyframeRecord, view: MappingView) -> Optional[WarpTerms]:
-        """LightGlue matches to the previous mapping keyframe, its keypoints lifted with the map's rendered depth (or
-        their own stereo depth: ``tracking.warp_lift``)."""
+        """LightGlue matches to the previous mapping keyframe, its keypoints lifted with their own stereo depth (or,
+        ``tracking.warp_lift: rendered``, with the map's depth rendered at its pose)."""
         if self.matcher is None or not self.cfg.tracking.warp_loss:
             return None
         prev = self._previous
@@ -294,14 +294,12 @@ class GaussianSlam:
         m = self.matcher.match(prev.record_features, record.features)
         if len(m.index0) == 0:
             return None
-        stereo = self.cfg.tracking.warp_lift == "stereo"
-        out = None
-        if not stereo:
-            with torch.no_grad():
-                out = self.mapper.render(prev.view)
         f = prev.record_features
-        return warp_terms(out, prev.T_world_cam, f.keypoints[m.index0], f.descriptors[m.index0],
-                          record.features.keypoints[m.index1], record.features.descriptor_map, view.camera,
-                          view.camera.width / self.intrinsics.width, self.cfg.tracking, self.mapper.gaussians.means.dtype,
-                          prev.view.depth.numpy(),
-                          prev.points_cam[m.index0] if stereo else None)
+        args = (prev.T_world_cam, f.keypoints[m.index0], f.descriptors[m.index0], record.features.keypoints[m.index1],
+                record.features.descriptor_map, view.camera, view.camera.width / self.intrinsics.width,
+                self.cfg.tracking, self.mapper.gaussians.means.dtype)
+        if self.cfg.tracking.warp_lift == "stereo":
+            return warp_terms(None, *args, stereo_points_prev=prev.points_cam[m.index0])
+        with torch.no_grad():
+            out = self.mapper.render(prev.view)
+        return warp_terms(out, *args, stereo_depth_prev=prev.view.depth.numpy())
