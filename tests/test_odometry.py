@@ -184,6 +184,48 @@ def test_a_keyframe_that_takes_seconds_never_delays_a_frames_pose(indoor_frames)
     assert max(errors) < 0.05
 
 
+class _ThreadCountingKlt:
+    """The odometry's KLT tracker, counting its calls per thread (the frame path's: ``frame_calls``)."""
+
+    def __init__(self, inner):
+        import threading
+
+        self.inner, self.frame_thread, self.frame_calls, self.other_calls = inner, threading.current_thread(), 0, 0
+
+    def track(self, *args, **kwargs):
+        import threading
+
+        if threading.current_thread() is self.frame_thread:
+            self.frame_calls += 1
+        else:
+            self.other_calls += 1
+        return self.inner.track(*args, **kwargs)
+
+
+def test_a_keyframe_adopted_late_is_caught_up_in_the_background_not_in_the_frame_path(indoor_frames):
+    """A keyframe ready ten frames after its own is KLT-tracked through the frames since by the keyframe worker; the
+    frame path tracks each frame once (twice when it retries from the keyframe image), never the whole catch-up."""
+    import time
+
+    _, frames = indoor_frames
+    cfg = _indoor(40, "odometry.max_rotation_deg=0.5")  # keyframes due every few frames
+    odo = StereoOdometry(cfg, extractor=_SlowExtractor(cfg, delay=0.5), initial_pose=frames[0].T_world_cam)
+    klt = odo.klt = _ThreadCountingKlt(odo.klt)
+    per_frame, results, t0 = [], [], time.perf_counter()
+    for i, f in enumerate(frames):
+        klt.frame_calls = 0
+        results.append(odo.process(f))
+        per_frame.append(klt.frame_calls)
+        time.sleep(max(0.0, t0 + (i + 1) / cfg.rig.rate_hz - time.perf_counter()))
+    odo.close()
+    assert odo.stats.keyframes >= 2, "keyframes were built and adopted"
+    assert klt.other_calls >= 8, "the keyframe worker tracked the keyframes' points through the frames since"
+    assert max(per_frame) <= 3, per_frame  # before: the adopting frame tracked through up to 8 frames (+ its own)
+    # a stress (a keyframe every few frames, each 0.5 s late, at 320x240): the tracker's own error stays centimetres
+    errors = [_relative_error(f.T_world_cam, r.T_world_cam)[0] for f, r in zip(frames, results)]
+    assert all(r.reset_counter == 0 for r in results) and max(errors) < 0.15
+
+
 def test_the_frame_rate_tracker_alone_keeps_tracking_with_corners_and_sparse_stereo():
     # 6 s of the drone flight at 320x240 where no keyframe after the first ever comes (the extractor fails): the
     # frames are posed by KLT on the first keyframe's corners (or its learned keyframe's points) and on the corners

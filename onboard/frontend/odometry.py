@@ -81,7 +81,8 @@ from .sparse_stereo import STEREO_KLT, sparse_stereo_depth
 
 MAX_EXTRAPOLATION_S = 1.0  # a longer gap between frames is bridged by one second of constant velocity
 RECENT_FRAMES_S = 2.0  # how far back a keyframe adopted late is tracked through the frames since it
-CATCH_UP_STEPS = 8  # through at most this many of them (evenly spaced), ~2 ms each
+CATCH_UP_STEPS = 8  # through at most this many of them (evenly spaced), 10-20 ms each at 640x480
+CATCH_UP_PASSES = 3  # the keyframe worker's passes through the frames posed while it built and caught up
 ORB_WIDER_SEARCH = 3.0  # the ORB mode's second search, when the first found too few inliers: this times the radius
 
 
@@ -289,6 +290,7 @@ class StereoOdometry:
         self.budget = KeyframeBudget(cfg.rig.rate_hz, cfg.features.detect_scale)
         # the last frames posed (stamp_ns, gray, T_world_cam): a keyframe adopted late is tracked through them
         self._recent: collections.deque = collections.deque(maxlen=int(np.ceil(RECENT_FRAMES_S * cfg.rig.rate_hz)))
+        self._recent_lock = threading.Lock()  # the frame path appends, the keyframe worker reads
         self._calibration = calibration
 
     # -- public -------------------------------------------------------------------------------
@@ -317,7 +319,8 @@ class StereoOdometry:
             return self._track_inline(frame, gray, guess, klt, tracked, start)
         result = self._track_never_waiting(frame, gray, guess, klt, tracked, start)
         if result.posed:
-            self._recent.append((frame.stamp_ns, gray, result.T_world_cam))
+            with self._recent_lock:
+                self._recent.append((frame.stamp_ns, gray, result.T_world_cam))
         return result
 
     def degraded(self) -> list[str]:
@@ -468,11 +471,14 @@ class StereoOdometry:
                                                  self.budget.aliked_scale(), reason == "weak klt")
 
     def _background_keyframe(self, frame: StereoFrame, gray: np.ndarray, kf: _Keyframe, T_world_klt: np.ndarray,
-                             reason: str, scale: float, lightglue: bool) -> tuple[_Keyframe, np.ndarray, int]:
+                             reason: str, scale: float,
+                             lightglue: bool) -> tuple[_Keyframe, np.ndarray, int, _Track, int]:
         """Worker thread: the keyframe of ``frame`` (ALIKED at ``scale``), posed by LightGlue + PnP against ``kf`` when
         ``lightglue`` (the tracker's pose was weak) and that is strong and agrees with the tracker's pose
         ``T_world_klt``, else at that pose.
-        Returns the keyframe, ``T_world_klt`` and the frame's stamp."""
+        The keyframe's points are then KLT-tracked through the frames posed meanwhile (:meth:`_catch_up`), here and
+        not in the frame path: through eight frames at 640x480 that took 65-150 ms, a pose that late.
+        Returns the keyframe, ``T_world_klt``, the frame's stamp, its tracks and the stamp of the frame they reached."""
         features = self._timed("aliked", self.extractor.extract, frame.left,
                                with_descriptor_map=self.keyframe_sink is not None, scale=scale)
         depth = self._depth(frame)
@@ -484,7 +490,15 @@ class StereoOdometry:
                 T_lg = kf.T_world_cam @ lg.T_kf_cur
                 if np.linalg.norm(T_lg[:3, 3] - T_world_klt[:3, 3]) < self.cfg.odometry.max_step_m:
                     T = T_lg
-        return self._new_keyframe(frame, gray, T, features, depth), T_world_klt, frame.stamp_ns
+        keyframe = self._new_keyframe(frame, gray, T, features, depth)
+        track = _Track(keyframe.image, np.arange(len(keyframe.points)), keyframe.uv.astype(np.float32))
+        reached_ns = frame.stamp_ns
+        for _ in range(CATCH_UP_PASSES):  # frames keep coming while it catches up
+            track, caught_ns = self._catch_up(keyframe, T_world_klt, track, reached_ns)
+            if caught_ns == reached_ns:
+                break
+            reached_ns = caught_ns
+        return keyframe, T_world_klt, frame.stamp_ns, track, reached_ns
 
     def _adopt_background_keyframe(self, wait: bool) -> bool:
         """Make the keyframe built in the background the current one (once it is ready, or waiting for it), unless it
@@ -494,13 +508,13 @@ class StereoOdometry:
             return False
         self._background = None
         try:
-            keyframe, T_world_tracked, stamp_ns = job.result()
+            keyframe, T_world_tracked, stamp_ns, track, reached_ns = job.result()
         except Exception as e:  # a failed background keyframe is dropped: tracking goes on with the old one
             log.warning("odometry: building a keyframe failed: %s", e)
             return False
         if self._background_generation != self._generation:  # started before a loss: its pose chain is gone
             return False
-        track = self._catch_up(keyframe, T_world_tracked, stamp_ns)
+        track, _ = self._catch_up(keyframe, T_world_tracked, track, reached_ns)  # the frames since the worker's last
         o = self.cfg.odometry
         if self._orb_points is None and len(track.ids) < min(o.tracker_min_points, len(self._track.ids)):
             # built too long ago: fewer of its points reach this frame than the old keyframe still tracks
@@ -518,22 +532,24 @@ class StereoOdometry:
         self._emit(keyframe)
         return True
 
-    def _catch_up(self, keyframe: _Keyframe, T_world_tracked: np.ndarray, stamp_ns: int) -> _Track:
-        """The tracks of a keyframe adopted after frames went on: its keypoints KLT-tracked from its image through
-        (at most ``CATCH_UP_STEPS`` of) the frames posed since, each search started at the points' projection under
-        that frame's pose relative to the keyframe's frame as the tracker posed it (``T_world_tracked``): one long
-        jump from an old image loses the points a few short steps keep."""
-        track = _Track(keyframe.image, np.arange(len(keyframe.points)), keyframe.uv.astype(np.float32))
-        later = [r for r in self._recent if r[0] > stamp_ns]
+    def _catch_up(self, keyframe: _Keyframe, T_world_tracked: np.ndarray, track: _Track,
+                  reached_ns: int) -> tuple[_Track, int]:
+        """The tracks of a keyframe adopted after frames went on: ``track`` (its points, where the frame of stamp
+        ``reached_ns`` saw them) KLT-tracked on through (at most ``CATCH_UP_STEPS`` of) the frames posed since, each
+        search started at the points' projection under that frame's pose relative to the keyframe's frame as the
+        tracker posed it (``T_world_tracked``): one long jump from an old image loses the points a few short steps
+        keep. Returns the tracks and the stamp of the last frame they reached."""
+        with self._recent_lock:
+            later = [r for r in self._recent if r[0] > reached_ns]
         if not later:
-            return track
+            return track, reached_ns
         steps = [later[i] for i in np.unique(np.linspace(0, len(later) - 1, min(CATCH_UP_STEPS, len(later))).astype(int))]
         T_kf_world = inverse(T_world_tracked)
         for _, image, T_world_cam in steps:
             guess = self._projected(keyframe.points[track.ids], T_kf_world @ T_world_cam, track.uv)
             tracks = self._timed("klt", self.klt.track, track.image, track.uv, image, guess)
             track = _Track(image, track.ids[tracks.ok], tracks.uv[tracks.ok])
-        return track
+        return track, steps[-1][0]
 
     def _depth(self, frame: StereoFrame) -> np.ndarray:
         return self._timed("depth", self.stereo.compute, frame.left, frame.right).depth
