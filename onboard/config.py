@@ -234,6 +234,9 @@ class GaussianMapConfig(_Section):
                                 "this scale (0.5: 320x240 from 640x480)")
     max_correction_m: float = Field(default=1.0, gt=0, description="a correction of the frame-rate poses larger "
                                     "than this is a re-initialisation (reset_counter + 1)")
+    correct_odometry: bool = Field(default=True, description="the tracked mapping keyframes' poses correct the "
+                                   "frame-rate poses sent (false: the map is still built and tracked on, the poses "
+                                   "sent are the odometry's)")
     seed: int = Field(default=0, description="random choice of older window keyframes (offline runs are "
                       "deterministic for a seed)")
     live: bool = Field(default=True, description="the onboard process: tracking and mapping in their own OS process "

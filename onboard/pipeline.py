@@ -5,7 +5,8 @@ the Gaussian SLAM (``onboard.slam``: in the caller's thread offline, in a mappin
 world-frame correction ``C = T_tracked @ inv(T_odometry)`` of its keyframe; every frame's pose goes out as
 ``C @ T_odometry`` with the latest correction, so that frames after a tracked keyframe are chained from its corrected
 pose. A correction that moves the current pose by more than ``gs.max_correction_m`` is a re-initialisation: the
-frame's ``reset_counter`` is the odometry's plus the count of those. ``gs.enabled: false``: the odometry alone.
+frame's ``reset_counter`` is the odometry's plus the count of those. ``gs.correct_odometry: false``: the map is built
+and tracked on, the poses go out as the odometry's. ``gs.enabled: false``: the odometry alone.
 
 With a flight folder, the closed submaps are written into it (``onboard.submap``); a folder that holds a flight
 already is resumed: a new segment with a new odometry origin, ``reset_counter`` starting above the last one sent.
@@ -95,7 +96,8 @@ class SlamEstimator:
             return r
         self._edge_quality = min(self._edge_quality, max(0.0, r.quality) if r.posed else 0.0)  # untracked: a guess
         for outcome in self.mapping.take_outcomes():
-            self.correction.apply(outcome, r.T_world_cam)
+            if self.cfg.gs.correct_odometry:
+                self.correction.apply(outcome, r.T_world_cam)
             self.outcomes.append(outcome)
         out = replace(r, T_world_cam=self.correction(r.T_world_cam), reset_counter=self.reset_counter)
         self._note_reset()

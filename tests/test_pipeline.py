@@ -47,3 +47,19 @@ def test_the_flight_folder_fills_as_the_flight_goes_and_a_restart_resumes_it(fra
     assert [s["origin"] for s in flight["segments"]] == ["start", "resume"] and flight["complete"]
     ids = [m.submap_id for m in validate_flight(tmp_path)]
     assert ids == list(range(len(ids))) and len(ids) > len(submaps)
+
+
+def test_without_correct_odometry_the_map_is_tracked_on_and_the_poses_sent_stay_the_odometrys(frames):
+    def poses(*extra):
+        cfg = small_sim_config("sim_indoor", 40, (*SETTINGS, *extra))
+        estimator = SlamEstimator(cfg, calibration=frames[0].calibration, initial_pose=frames[0].T_world_cam)
+        out = np.stack([estimator.process(f).T_world_cam for f in frames[:20]])
+        estimator.close()
+        return out, estimator.outcomes
+
+    odometry, _ = poses("gs.enabled=false")
+    corrected, outcomes = poses()
+    uncorrected, tracked_on = poses("gs.correct_odometry=false")
+    assert sum(o.tracked for o in outcomes) >= 1 and sum(o.tracked for o in tracked_on) >= 1
+    assert np.abs(corrected - odometry).max() > 1e-6, "the tracked keyframes corrected the poses sent"
+    np.testing.assert_allclose(uncorrected, odometry, atol=1e-9)
