@@ -177,7 +177,9 @@ class TrackingConfig(_Section):
     lr_rotation: float = Field(default=4e-4, gt=0, description="Adam learning rate of the rotation (rad)")
     lr_translation: float = Field(default=2e-3, gt=0, description="Adam learning rate of the translation (m)")
     render_loss: bool = Field(default=True, description="use L_render (off: warp loss alone, for the ablation)")
-    warp_loss: bool = Field(default=True, description="use L_warp (off: render loss alone, for the ablation)")
+    warp_loss: bool = Field(default=True, description="use L_warp (off: render loss alone; in line, keyframe ATE "
+                            "-78 % over the indoor flight's revisited room, +41 % along the urban road: "
+                            "tools/bench/README.md)")
     max_keypoint_depth_m: float = Field(default=30.0, gt=0, description="keypoints farther away are masked out")
     warp_depth_agreement: float = Field(default=0.1, ge=0, description="keypoints whose rendered depth differs from "
                                         "their keyframe's stereo depth by more than this share are masked out (the "
