@@ -1,5 +1,6 @@
 """Stereo odometry on simulated flights: poses against ground truth, keyframes, loss and recovery."""
 import json
+import threading
 
 import numpy as np
 import pytest
@@ -188,13 +189,9 @@ class _ThreadCountingKlt:
     """The odometry's KLT tracker, counting its calls per thread (the frame path's: ``frame_calls``)."""
 
     def __init__(self, inner):
-        import threading
-
         self.inner, self.frame_thread, self.frame_calls, self.other_calls = inner, threading.current_thread(), 0, 0
 
     def track(self, *args, **kwargs):
-        import threading
-
         if threading.current_thread() is self.frame_thread:
             self.frame_calls += 1
         else:
