@@ -189,6 +189,14 @@ class TrackingConfig(_Section):
                                                      "map's rendered depth (the paper's; the map blurs depth at the "
                                                      "edges where keypoints lie: in line, keyframe ATE +38 / +13 % "
                                                      "against +25 / -1 % indoor / urban)")
+    revisit_share: float = Field(default=0.5, ge=0, le=1, description="a mapping keyframe whose view the map holds "
+                                 "for more than this share from an earlier pass over the same ground "
+                                 "(onboard/tracking/revisit.py) is tracked by L_render alone (in line, keyframe ATE "
+                                 "over the indoor flight's revisited room: tools/bench/README.md); 1: never")
+    revisit_keyframes: int = Field(default=10, ge=1, description="Gaussians of an earlier pass: seeded by a mapping "
+                                   "keyframe at least this many mapping keyframes back")
+    revisit_path_ratio: float = Field(default=2.0, ge=1, description="and by one the drone has flown away from and "
+                                      "back: the path since it longer than this times the straight distance to it")
     min_coverage: float = Field(default=0.2, ge=0, le=1, description="less of the view under the silhouette mask: "
                                 "the map cannot track this keyframe (rejected)")
     patience: int = Field(default=8, ge=1, description="early stop after this many steps without a 0.1 % better loss")

@@ -6,6 +6,8 @@ For each mapping keyframe (a :class:`KeyframeRecord` with its odometry pose):
    keyframe: its odometry pose, which fixes the map's world frame to the odometry's);
 2. the warp terms: LightGlue matches of its ALIKED keypoints to the previous mapping keyframe's, those keypoints
    lifted with their stereo depth (``tracking.warp_lift``; or with the map's depth rendered at the previous pose);
+   none when the map holds more than ``tracking.revisit_share`` of the view from an earlier pass over the same
+   ground (``onboard.tracking.revisit``): such a keyframe is tracked by the render loss alone;
 3. tracking (``onboard.tracking.gs_tracker``) from the prior; a rejected result leaves the prior;
 4. mapping (``onboard.mapping.mapper``) at the pose kept.
 
@@ -37,6 +39,7 @@ from ..mapping.view import MappingView
 from ..submap.format import Submap, encode_image
 from ..submap.keyframes import KeyframeDatabase, KeyframeEntry
 from ..tracking.gs_tracker import TrackingResult, WarpTerms, track, warp_terms
+from ..tracking.revisit import earlier_pass_keyframes, earlier_pass_share
 from .budget import TimeBudget
 
 log = logging.getLogger(__name__)
@@ -49,7 +52,9 @@ class KeyframeOutcome:
     """What the Gaussian SLAM made of one mapping keyframe. T_odometry: its odometry pose; T_prior: where tracking
     started; T_world_cam: the pose kept (tracked, or the prior when tracking was rejected or skipped); skipped: the
     keyframe could not be used (no valid depth...; ``reason`` says why); matches: LightGlue matches used by L_warp;
-    tracking_iterations / mapping_iterations: the steps each ran."""
+    tracking_iterations / mapping_iterations: the steps each ran; revisit_share: the share of its view the map held from
+    an earlier pass (``onboard.tracking.revisit``; over ``tracking.revisit_share``: tracked by the render loss
+    alone)."""
 
     index: int
     stamp_ns: int
@@ -67,6 +72,7 @@ class KeyframeOutcome:
     submap_id: int = 0
     closed_submap: bool = False
     mapping_iterations: int = 0
+    revisit_share: float = 0.0
 
     def to_json(self) -> dict:
         return {"index": self.index, "stamp_ns": self.stamp_ns, "T_odometry": self.T_odometry.tolist(),
@@ -74,7 +80,7 @@ class KeyframeOutcome:
                 "skipped": self.skipped, "reason": self.reason, "matches": self.matches, "gaussians": self.gaussians,
                 "seeded": self.seeded, "timings_s": self.timings_s, "tracking_iterations": self.tracking_iterations,
                 "submap_id": self.submap_id, "closed_submap": self.closed_submap,
-                "mapping_iterations": self.mapping_iterations}
+                "mapping_iterations": self.mapping_iterations, "revisit_share": self.revisit_share}
 
     @classmethod
     def from_json(cls, d: dict) -> "KeyframeOutcome":
@@ -84,7 +90,7 @@ class KeyframeOutcome:
                    bool(d["tracked"]), bool(d["skipped"]), str(d["reason"]), int(d["matches"]), int(d["gaussians"]),
                    int(d["seeded"]), {str(k): float(v) for k, v in d["timings_s"].items()},
                    int(d["tracking_iterations"]), int(d["submap_id"]), bool(d["closed_submap"]),
-                   int(d["mapping_iterations"]))
+                   int(d["mapping_iterations"]), float(d["revisit_share"]))
 
     @property
     def rejected(self) -> bool:
@@ -169,11 +175,12 @@ class GaussianSlam:
         view.T_world_cam = prior
         self.mapper.drop_non_finite()
         result: Optional[TrackingResult] = None
-        matches = 0
+        matches, revisit = 0, 0.0
         no_time = not track_it and len(self.mapper) > 0 and self._previous is not None
         if len(self.mapper) and self._previous is not None and not no_time:
             t = time.perf_counter()
-            warp = self._warp_terms(record, view)
+            revisit = self._earlier_pass_share(view)
+            warp = None if revisit > self.cfg.tracking.revisit_share else self._warp_terms(record, view)
             timings["match"] = time.perf_counter() - t
             matches = 0 if warp is None else len(warp)
             result = track(self.mapper.gaussians, view, prior, warp, self.cfg.tracking, self.backend, track_stop)
@@ -192,7 +199,7 @@ class GaussianSlam:
         return self._keep(KeyframeOutcome(record.index, record.stamp_ns, record.T_world_cam, prior, view.T_world_cam,
                                           tracked, False, reason, matches, step.gaussians, step.seeded, timings,
                                           0 if result is None else result.iterations, submap_id, closed,
-                                          step.iterations))
+                                          step.iterations, revisit))
 
     def catalogue(self, record: KeyframeRecord) -> KeyframeOutcome:
         """A mapping keyframe the mapping had no time for: into the submap's keyframe database (for loop closure) at
@@ -282,6 +289,22 @@ class GaussianSlam:
             return np.asarray(record.T_world_cam, np.float64).copy()
         p = self._previous
         return p.T_world_cam @ inverse(p.T_odometry) @ record.T_world_cam
+
+    def _earlier_pass_share(self, view: MappingView) -> float:
+        """The share of ``view`` (at its prior) that the map holds from an earlier pass over the same ground (0 when
+        the warp loss is off: the share changes nothing then)."""
+        t = self.cfg.tracking
+        if not t.warp_loss or t.revisit_share >= 1 or not self.submap.entries:
+            return 0.0
+        entries = self.submap.entries
+        earlier = earlier_pass_keyframes(np.array([e.T_world_cam[:3, 3] for e in entries]), view.T_world_cam[:3, 3],
+                                         t.revisit_keyframes, t.revisit_path_ratio)
+        if not earlier.any():
+            return 0.0
+        ids = torch.as_tensor([e.keyframe_id for e in entries])[torch.from_numpy(earlier)]
+        gaussians = self.mapper.gaussians
+        return earlier_pass_share(gaussians, torch.isin(gaussians.keyframe_ids, ids.to(gaussians.keyframe_ids.device)),
+                                  view.camera, view.T_world_cam, self.backend)
 
     def _warp_terms(self, record: KeyframeRecord, view: MappingView) -> Optional[WarpTerms]:
         """LightGlue matches to the previous mapping keyframe, its keypoints lifted with their own stereo depth (or,

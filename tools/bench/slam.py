@@ -155,6 +155,8 @@ def summarise(name, variants, odo_frames, held_out, closed, gt, out: Path, ablat
     s = {"flight": name, "frames": len(gt[0]), "mapping_keyframes": len(outcomes),
          "tracked": sum(o.tracked for o in outcomes),
          "rejected": sum(o.rejected for o in outcomes),
+         "tracked_by_render_alone": sum(o.tracked and o.revisit_share > full.cfg.tracking.revisit_share
+                                        for o in outcomes),
          "reject_reasons": sorted({o.reason for o in outcomes if not o.tracked}),
          "ate_keyframes_odometry_m": _ate(kf_stamps, [o.T_odometry for o in outcomes], gt),
          "ate_keyframes_gs_m": _ate(kf_stamps, [o.T_world_cam for o in outcomes], gt),
@@ -231,14 +233,15 @@ def main(argv: list[str] | None = None) -> None:
                        a.overrides, a.submaps)
         rows.append(s)
         print(json.dumps({k: v for k, v in s.items() if k != "gaussians_over_time"}), flush=True)
-    print("\n| flight | frames | mapping keyframes (tracked / rejected) | keyframe ATE: odometry -> GS | change | "
+    print("\n| flight | frames | mapping keyframes (tracked / rejected; tracked on a revisit, by render alone) | "
+          "keyframe ATE: odometry -> GS | change | "
           "every frame ATE: without -> with correction | held-out PSNR / SSIM (frames) |")
     print("|---|---|---|---|---|---|---|")
     for s in rows:
         change = 100 * (s["ate_keyframes_gs_m"] / s["ate_keyframes_odometry_m"] - 1)
         q = "n/a" if s["psnr_db"] is None else f"{s['psnr_db']:.1f} dB / {s['ssim']:.3f} ({s['held_out_frames']})"
         print(f"| {s['flight']} | {s['frames']} ({s['submaps']} submaps) | {s['mapping_keyframes']} "
-              f"({s['tracked']} / {s['rejected']}) | "
+              f"({s['tracked']} / {s['rejected']}; {s['tracked_by_render_alone']}) | "
               f"{s['ate_keyframes_odometry_m']:.3f} -> {s['ate_keyframes_gs_m']:.3f} m | {change:+.0f} % | "
               f"{s['ate_frames_odometry_m']:.3f} -> {s['ate_frames_corrected_m']:.3f} m | {q} |")
     print("\n| flight (first frames) | prior only | + render | + warp | + both |")
