@@ -98,6 +98,15 @@ def _incoming_bytes(out):
         else 0
 
 
+def _bytes_so_far(out):
+    """All bytes under out, read while the receiver writes there: counted again when a file is renamed meanwhile."""
+    while True:
+        try:
+            return sum(p.stat().st_size for p in out.rglob("*") if p.is_file()) if out.exists() else 0
+        except FileNotFoundError:
+            continue
+
+
 def test_the_receiver_killed_and_the_link_dropped_mid_transfer_resume(flight, tmp_path):
     cfg, onboard, store = flight
     store.write(make_submap(2, keyframes=3, gaussians=2500, first_keyframe=4))
@@ -112,7 +121,7 @@ def test_the_receiver_killed_and_the_link_dropped_mid_transfer_resume(flight, tm
     receiver_cli = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     try:
         t0 = time.monotonic()
-        while _incoming_bytes(out) + sum(len(d) for d in (_files(out).values() if out.exists() else [])) < total / 4:
+        while _bytes_so_far(out) < total / 4:
             assert time.monotonic() - t0 < 60 and receiver_cli.poll() is None
             time.sleep(0.05)
     finally:
