@@ -299,8 +299,6 @@ class GaussianSlam:
         entries = self.submap.entries
         earlier = earlier_pass_keyframes(np.array([e.T_world_cam[:3, 3] for e in entries]), view.T_world_cam[:3, 3],
                                          t.revisit_keyframes, t.revisit_path_ratio)
-        if not earlier.any():
-            return 0.0
         ids = torch.as_tensor([e.keyframe_id for e in entries])[torch.from_numpy(earlier)]
         gaussians = self.mapper.gaussians
         return earlier_pass_share(gaussians, torch.isin(gaussians.keyframe_ids, ids.to(gaussians.keyframe_ids.device)),
