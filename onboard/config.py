@@ -226,6 +226,10 @@ class MappingConfig(_Section):
     seed_silhouette: float = Field(default=0.5, gt=0, le=1, description="seed where the rendered silhouette is lower")
     seed_depth_error: float = Field(default=0.1, gt=0, description="or where the rendered depth lies behind the "
                                     "stereo depth by more than this relative error")
+    seed_coarse_ratio: float = Field(default=2.0, ge=0, description="and where the Gaussians covering a pixel are "
+                                     "over this many times a new seed's size there (a surface mapped from afar, now "
+                                     "seen closer: no densification onboard); the coarse ones on that surface are "
+                                     "replaced. 0: off")
     seed_opacity: float = Field(default=0.5, gt=0, lt=1)
     prune_opacity: float = Field(default=0.005, gt=0, lt=1, description="Gaussians less opaque are removed")
     prune_scale_factor: float = Field(default=10.0, gt=1, description="Gaussians grown larger than this times their "

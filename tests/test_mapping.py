@@ -1,4 +1,5 @@
-"""Gaussian mapping: seeding only where the map is empty or wrong, a map fitted to two views reproducing a third,
+"""Gaussian mapping: seeding only where the map is empty, wrong or too coarse for the view, a map fitted to two views
+reproducing a third,
 pruning, a stop ending the iterations (the live time budget), the keyframe window, SSIM against scikit-image and its gradient against finite differences."""
 import numpy as np
 import pytest
@@ -10,7 +11,7 @@ from onboard.config import MappingConfig
 from onboard.mapping.losses import ssim
 from onboard.mapping.mapper import GaussianMapper
 from onboard.mapping.ops import prune, sanitize_gradients
-from onboard.mapping.seeding import seed_gaussians, seed_mask
+from onboard.mapping.seeding import coarse_gaussians, footprint_ratio, seed_gaussians, seed_mask
 from onboard.mapping.window import select_window
 from onboard.splat import GaussianMap, render
 
@@ -59,6 +60,47 @@ def test_depth_beyond_the_limit_is_not_seeded(scene):
     view = rendered_view(scene, pose())
     assert seed_mask(view, None, MappingConfig(seed_max_depth_m=2.5)).sum() == \
         seed_mask(view, None, MappingConfig())[view.depth < 2.5].sum()
+
+
+def test_a_surface_mapped_from_afar_is_seeded_anew_when_seen_closer(scene):
+    far, near = rendered_view(scene, pose(0, 0, -3), 0), rendered_view(scene, pose(0.1, 0, 1.5), 1)
+    beside_far = rendered_view(scene, pose(0.3, 0, -3), 2)
+    held_out = rendered_view(scene, pose(0.0, 0.05, 1.4), 3)
+    quality = {}
+    for coarse_ratio in (2.0, 0.0):
+        mapper = GaussianMapper(MappingConfig(iterations=10, window_random=0, seed_coarse_ratio=coarse_ratio), seed=0)
+        mapper.add_keyframe(far)  # the wall 6 m away: seeds of 0.1 m
+        cfg, g = mapper.cfg, mapper.gaussians
+        with torch.no_grad():
+            rendered = mapper.render(near)
+        covered = rendered.silhouette > 0.5
+        ratio = footprint_ratio(g, near, cfg)
+        # 1.5 m away a seed is 4x smaller (more, as the far ones grew), from the same distance the same size
+        assert float(ratio[covered].median()) > 3.5
+        assert 0.8 < float(footprint_ratio(g, beside_far, cfg)[covered].median()) < 1.3
+        with torch.no_grad():
+            beside = mapper.render(beside_far)
+        assert seed_mask(beside_far, beside, cfg, footprint_ratio(g, beside_far, cfg)).sum() == \
+            seed_mask(beside_far, beside, cfg).sum()  # nothing coarse there: only where the map is empty or wrong
+        without = int(seed_mask(near, rendered, cfg).sum())
+        assert without < 0.05 * near.valid_depth[1::2, 1::2].sum()  # the map covers the near view at the right depth
+        seeded = int(seed_mask(near, rendered, cfg, ratio).sum())
+        replaced = coarse_gaussians(g, near, rendered, ratio, cfg)
+        if coarse_ratio:
+            assert seeded > 0.95 * near.valid_depth[1::2, 1::2].sum()
+            # replaced: coarse Gaussians on the wall the near view sees, none outside it
+            centres = g.means[replaced].detach().numpy()
+            assert replaced.sum() > 50 and (np.abs(centres[:, 0] - 0.1) < 1.2).all() and (np.abs(centres[:, 1]) < 1.0).all()
+        else:
+            assert seeded == without and not replaced.any()
+        n_before = len(mapper)
+        step = mapper.add_keyframe(near)
+        assert len(mapper) == n_before + step.seeded - step.pruned
+        with torch.no_grad():
+            out = mapper.render(held_out)
+        mask = out.silhouette.numpy() > 0.99
+        quality[coarse_ratio] = psnr(np.clip(out.color.numpy(), 0, 1), held_out.image.numpy(), mask)
+    assert quality[2.0] > quality[0.0] + 2.0, quality  # the far seeds blur the wall seen from close
 
 
 def test_a_map_fitted_to_two_views_reproduces_a_third(scene):

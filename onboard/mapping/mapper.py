@@ -1,5 +1,6 @@
-"""Gaussian mapping (poses frozen): each new mapping keyframe seeds Gaussians where the map is empty or wrong, then
-Adam optimises the Gaussians over a window of keyframes, then faint and overgrown Gaussians are pruned.
+"""Gaussian mapping (poses frozen): each new mapping keyframe seeds Gaussians where the map is empty, wrong or too
+coarse for the view (replacing the coarse ones there: :mod:`.seeding`), then Adam optimises the Gaussians over a
+window of keyframes, then faint and overgrown Gaussians are pruned.
 
 Loss per view, as the released code: ``color_weight * ((1 - w) L1 + w (1 - SSIM))`` on color (w = ``ssim_weight``)
 + L1 of the rendered (alpha-weighted) depth where the stereo depth is valid. Iterations alternate between the
@@ -21,7 +22,7 @@ from ..splat.gaussians import GaussianMap
 from ..splat.render import RenderOutput, render
 from .losses import masked_l1, ssim
 from .ops import drop_non_finite, prune, sanitize_gradients
-from .seeding import seed_gaussians
+from .seeding import coarse_gaussians, footprint_ratio, seed_gaussians
 from .view import MappingView
 from .window import select_window
 
@@ -30,8 +31,9 @@ log = logging.getLogger(__name__)
 
 @dataclass
 class MappingStep:
-    """What one keyframe did to the map: Gaussians seeded / pruned / in the map after, the window's size, the last
-    loss, CPU seconds of seeding and optimisation and the optimisation iterations run."""
+    """What one keyframe did to the map: Gaussians seeded / removed (pruned, or replaced by finer seeds) / in the map
+    after, the window's size, the last loss, CPU seconds of seeding and optimisation and the optimisation iterations
+    run."""
 
     seeded: int
     pruned: int
@@ -88,9 +90,20 @@ class GaussianMapper:
         cfg = self.cfg
         t0 = time.perf_counter()
         self.drop_non_finite()
-        with torch.no_grad():
-            rendered = self.render(view) if len(self) else None
-        new = seed_gaussians(view, rendered, cfg)
+        rendered = ratio = None
+        if len(self):
+            with torch.no_grad():
+                rendered = self.render(view)
+            if cfg.seed_coarse_ratio > 0:
+                ratio = footprint_ratio(self.gaussians, view, cfg, self.backend)
+        new = seed_gaussians(view, rendered, cfg, ratio)
+        replaced = 0
+        if ratio is not None and len(new):
+            coarse = coarse_gaussians(self.gaussians, view, rendered, ratio, cfg)
+            replaced = int(coarse.sum())
+            if replaced:
+                self.gaussians.remove(coarse, self._optimizer)
+                self._seed_log_scales = self._seed_log_scales[~coarse]
         if self.gaussians is None:
             self.gaussians = new
             self._optimizer = new.optimizer(self._learning_rates())
@@ -117,7 +130,8 @@ class GaussianMapper:
                                                   cfg.prune_scale_factor, self._optimizer)
         else:
             pruned = 0
-        return MappingStep(len(new), pruned, len(self), len(window), loss, t1 - t0, time.perf_counter() - t1, done)
+        return MappingStep(len(new), pruned + replaced, len(self), len(window), loss, t1 - t0,
+                           time.perf_counter() - t1, done)
 
     def _learning_rates(self) -> dict[str, float]:
         c = self.cfg
