@@ -24,7 +24,7 @@ import torch
 from ..config import MappingConfig
 from ..geometry.se3 import transform_points
 from ..splat.gaussians import GaussianMap
-from ..splat.render import RenderOutput, render
+from ..splat.render import RenderOutput, render_values
 from .view import MappingView
 
 
@@ -45,12 +45,7 @@ def footprint_ratio(gaussians: GaussianMap, view: MappingView, cfg: MappingConfi
     """(h, w): the alpha-weighted mean of :func:`size_ratio` over the Gaussians that cover each pixel of ``view``
     (one render, each Gaussian's color its ratio); 0 where nothing renders."""
     ratio, _ = size_ratio(gaussians, view, cfg)
-    params = {name: p.detach() for name, p in gaussians.parameters().items()}
-    params["colors"] = torch.from_numpy(np.clip(ratio, 0.0, 1e3)).to(gaussians.means.dtype).reshape(-1, 1) \
-        .expand(-1, 3).contiguous()
-    with torch.no_grad():
-        out = render(GaussianMap(**params, keyframe_ids=gaussians.keyframe_ids), view.camera, view.T_world_cam,
-                     backend=backend)
+    out = render_values(gaussians, torch.from_numpy(np.clip(ratio, 0.0, 1e3)), view.camera, view.T_world_cam, backend)
     return torch.where(out.silhouette > 1e-6, out.color[..., 0] / out.silhouette.clamp_min(1e-6),
                        torch.zeros_like(out.silhouette))
 

@@ -136,3 +136,15 @@ def render(gaussians: GaussianMap, camera: PinholeIntrinsics, T_world_cam, pose_
             cpu_kernel.set_threads(threads)
         color, depth, silhouette = _RasterizeCPU.apply(*args, bg, camera.width, camera.height)
     return RenderOutput(color, depth, silhouette, means2d, proj.radii, proj.visible)
+
+
+def render_values(gaussians: GaussianMap, values: torch.Tensor, camera: PinholeIntrinsics, T_world_cam,
+                  backend: str = "auto") -> RenderOutput:
+    """The map seen from ``T_world_cam`` (4, 4) with each Gaussian's color set to its entry of ``values`` (N,) in every
+    channel, without gradients: ``color[..., 0]`` (h, w) is the alpha-weighted sum of the values over each pixel's
+    Gaussians, beside its ``silhouette`` (a per-Gaussian quantity as an image: a flag, a size)."""
+    params = {name: p.detach() for name, p in gaussians.parameters().items()}
+    params["colors"] = values.to(gaussians.means.dtype).reshape(-1, 1).expand(-1, 3).contiguous()
+    with torch.no_grad():
+        return render(GaussianMap(**params, keyframe_ids=gaussians.keyframe_ids), camera, T_world_cam,
+                      backend=backend)

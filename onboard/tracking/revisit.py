@@ -16,7 +16,7 @@ import torch
 
 from ..geometry.camera import PinholeIntrinsics
 from ..splat.gaussians import GaussianMap
-from ..splat.render import render
+from ..splat.render import render_values
 
 
 def earlier_pass_keyframes(positions: np.ndarray, current: np.ndarray, min_keyframes: int,
@@ -40,11 +40,6 @@ def earlier_pass_share(gaussians: GaussianMap, earlier: torch.Tensor, camera: Pi
     make up (0 for an empty map or view)."""
     if len(gaussians) == 0 or not bool(earlier.any()):
         return 0.0
-    flag = earlier.to(gaussians.means.dtype).reshape(-1, 1).expand(-1, 3)
-    params = {name: p.detach() for name, p in gaussians.parameters().items()}
-    params["colors"] = flag
-    indicator = GaussianMap(**params, keyframe_ids=gaussians.keyframe_ids)
-    with torch.no_grad():
-        out = render(indicator, camera, T_world_cam, backend=backend)
+    out = render_values(gaussians, earlier, camera, T_world_cam, backend)
     silhouette = float(out.silhouette.sum())
     return 0.0 if silhouette <= 0 else min(1.0, float(out.color[..., 0].sum()) / silhouette)
