@@ -3,8 +3,8 @@
 - ``trajectory.tum`` / ``trajectory.kitti`` (+ ``trajectory_times.txt``): the optimised keyframe poses
   (T_world_cam); ``trajectory_onboard.tum``: the poses the drone kept, for comparison;
 - ``submaps/submap_NNNN.ply``: each submap's Gaussians moved into the optimised frame (3DGS layout);
-- ``loops.csv``: every verified candidate (query, match, score, matches, inliers, residual, sigmas, accepted or why
-  not, refined or why not);
+- ``loops.csv``: every verified candidate (query, match, score, matches, inliers, the render check, residual,
+  sigmas, accepted or why not, refined or why not);
 - ``trajectory.png``: top view before / after with the accepted loops drawn (and the ground truth when given);
 - ``report.md`` and ``summary.json``: counts, time per stage, the ground-truth evaluation when given.
 """
@@ -30,8 +30,8 @@ from onboard.submap.format import submap_folder  # noqa: E402
 from .run import OffboardResult  # noqa: E402
 
 LOOP_COLUMNS = ("query", "match", "query_submaps", "match_submaps", "score", "matches", "inliers", "accepted",
-                "reason", "refined", "refine_reason", "rms_px", "correction_m", "correction_deg", "sigma_rot_deg",
-                "sigma_m")
+                "reason", "render_psnr_db", "render_coverage", "refined", "refine_reason", "rms_px", "correction_m",
+                "correction_deg", "sigma_rot_deg", "sigma_m")
 
 
 def loop_rows(result: OffboardResult) -> list[dict]:
@@ -42,7 +42,8 @@ def loop_rows(result: OffboardResult) -> list[dict]:
         rows.append({"query": q.keyframe_id, "match": m.keyframe_id,
                      "query_submaps": " ".join(map(str, q.submaps)), "match_submaps": " ".join(map(str, m.submaps)),
                      "score": round(lp.score, 4), "matches": lp.matches, "inliers": lp.inliers,
-                     "accepted": lp.accepted, "reason": lp.reason, "refined": lp.refined,
+                     "accepted": lp.accepted, "reason": lp.reason, "render_psnr_db": round(lp.render_psnr_db, 2),
+                     "render_coverage": round(lp.render_coverage, 3), "refined": lp.refined,
                      "refine_reason": lp.refine_reason, "rms_px": round(lp.rms_px, 3),
                      "correction_m": round(lp.correction_m, 3), "correction_deg": round(lp.correction_deg, 3),
                      "sigma_rot_deg": round(float(np.degrees(lp.sigmas[0])), 4) if lp.sigmas is not None else "",

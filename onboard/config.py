@@ -327,6 +327,14 @@ class LoopConfig(_Section):
                                       "this share of the path flown between its keyframes (plus max_drift_floor_m) is "
                                       "rejected as implausible")
     max_drift_floor_m: float = Field(default=2.0, ge=0)
+    consistency_drift_fraction: float = Field(default=0.05, gt=0, description="two loops are consistent when the "
+                                              "cycle they close with the odometry errs at most this share of its "
+                                              "two odometry legs (plus max_drift_floor_m): the legs are flown along "
+                                              "the same places, so their drift mostly cancels")
+    min_render_psnr_db: float = Field(default=19.0, ge=0, description="the match's submap rendered at the loop's "
+                                      "PnP pose must reproduce the query keyframe's image to this PSNR (dB, where "
+                                      "its silhouette > 0.99); 0: no render check")
+    min_render_coverage: float = Field(default=0.1, gt=0, le=1, description="that mask's least share of the image")
     refine: bool = Field(default=True, description="refine the PnP prior by registering the query keyframe into the "
                          "candidate's submap (render + warp loss)")
     refine_iterations: int = Field(default=100, gt=0, description="Adam steps of the registration at most")

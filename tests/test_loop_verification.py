@@ -64,6 +64,7 @@ def test_pnp_prior_and_registration_recover_the_relative_pose(two_views):
     loop = verifier.verify(Candidate(1, 0, 0.9))
     assert loop.accepted, loop.reason
     assert loop.inliers >= 100
+    assert loop.render_psnr_db >= cfg.loop.min_render_psnr_db and loop.render_coverage > 0.5
     t_pnp, r_pnp = _error(loop.T_pnp, T_true)
     assert t_pnp < 0.02 and r_pnp < 0.6
     verifier.constrain(loop)
@@ -88,3 +89,21 @@ def test_a_correction_the_path_cannot_explain_is_refused(two_views):
     moved.nodes[1].T_world_cam[:3, 3] += [30.0, 0, 0]  # the onboard poses put the query 30 m away
     loop = LoopVerifier(moved, cfg, LightGlueMatcher(cfg.features), extractor).verify(Candidate(1, 0, 0.9))
     assert not loop.accepted and "the path flown can explain" in loop.reason
+
+
+def test_a_place_alike_only_in_its_features_is_refused_by_the_render_check(two_views):
+    kf, cfg, extractor, _ = two_views
+    # the same keypoints and 3D points (a repeated texture matches as well as the place itself), but the match's
+    # submap holds another look: its Gaussians' colors shuffled
+    match = kf.submaps[0]
+    shuffled = match.gaussians.select(torch.ones(len(match.gaussians), dtype=torch.bool))
+    with torch.no_grad():
+        shuffled.colors.copy_(shuffled.colors[torch.randperm(len(shuffled), generator=torch.Generator().manual_seed(0))])
+    other = FlightKeyframes([Submap(0, shuffled, match.keyframes, match.images), kf.submaps[1]], CAMERA,
+                            segment_starts=(0, 1))
+    loop = LoopVerifier(other, cfg, LightGlueMatcher(cfg.features), extractor).verify(Candidate(1, 0, 0.9))
+    assert loop.inliers >= 100 and not loop.accepted
+    assert loop.render_psnr_db < cfg.loop.min_render_psnr_db
+    assert "rendered at the loop pose" in loop.reason and "dB against the query image" in loop.reason
+    unchecked = cfg.model_copy(update={"loop": cfg.loop.model_copy(update={"min_render_psnr_db": 0.0})})
+    assert LoopVerifier(other, unchecked, LightGlueMatcher(cfg.features), extractor).verify(Candidate(1, 0, 0.9)).accepted

@@ -1,9 +1,11 @@
 """Pairwise consistency of loops (in the spirit of PCM, Mangelson et al. 2018): two loops are consistent when the
 cycle they close with the onboard odometry, query a -> match a -> (odometry) match b -> query b -> (odometry) query a,
 is near identity, within the drift the path flown along its two odometry legs can explain
-(``loop.max_drift_fraction`` of their length plus ``loop.max_drift_floor_m``). The loops kept are a largest set of
-mutually consistent ones (greedy maximum clique: by number of consistent peers, then inliers, each added only if consistent
-with all kept so far). A false loop (a place that looks like another) contradicts the true loops of the same revisit."""
+(``loop.consistency_drift_fraction`` of their length plus ``loop.max_drift_floor_m``: the two legs are flown along the
+same places, so their drifts mostly cancel, and the fraction is tighter than the drift gate's). The loops kept are a
+largest set of mutually consistent ones (greedy maximum clique: by number of consistent peers, then inliers, each added
+only if consistent with all kept so far). A false loop (a place that looks like another) contradicts the true loops of
+the same revisit."""
 
 from __future__ import annotations
 
@@ -35,7 +37,8 @@ def consistent_set(loops: list[Loop], poses: np.ndarray, path_m: np.ndarray, cfg
         for j in range(i + 1, n):
             a, b = loops[i], loops[j]
             legs = abs(path_m[a.match] - path_m[b.match]) + abs(path_m[a.query] - path_m[b.query])
-            ok[i, j] = ok[j, i] = cycle_error_m(a, b, poses) <= cfg.max_drift_fraction * legs + cfg.max_drift_floor_m
+            allowed = cfg.consistency_drift_fraction * legs + cfg.max_drift_floor_m
+            ok[i, j] = ok[j, i] = cycle_error_m(a, b, poses) <= allowed
     kept: list[int] = []
     order = sorted(range(n), key=lambda i: (-int(ok[i].sum()), -loops[i].inliers, i))  # ties: the most inliers
     for i in order:

@@ -1,10 +1,13 @@
 """Loop verification and the loop constraint (the paper's): a place-recognition candidate becomes a loop when the
 front end's relative pose of the two keyframes (LightGlue + PnP + RANSAC, :func:`onboard.frontend.relative_pose`)
-has at least ``loop.min_inliers`` inliers and a correction of the onboard poses that the path flown between them can
-explain; its relative pose is then refined by registering the query keyframe into the match's submap: that submap
-rendered from the PnP prior, the pose optimised by the onboard tracking's render + warp loss against the query
-keyframe's stored image (:func:`onboard.tracking.gs_tracker.track`, the map frozen). The warp term's 3D points are
-the match keyframe's stereo points (``loop.warp_points: stereo``, the depth its submap was seeded from: sharper than
+has at least ``loop.min_inliers`` inliers, a correction of the onboard poses that the path flown between them can
+explain, and the match's submap rendered at that pose looks like the query keyframe's stored image (masked PSNR at
+least ``loop.min_render_psnr_db``: a place that looks alike only in its features, e.g. a repeated texture, renders
+differently where its geometry and the rest of its look differ); its relative pose is then refined by registering
+the query keyframe into the match's submap: that submap rendered from the PnP prior, the pose optimised by the
+onboard tracking's render + warp loss against the query keyframe's stored image
+(:func:`onboard.tracking.gs_tracker.track`, the map frozen). The warp term's 3D points are the match keyframe's stereo
+points (``loop.warp_points: stereo``, the depth its submap was seeded from: sharper than
 the isotropic map's rendered depth at its edges) or, as onboard, its keypoints lifted with the rendered depth
 (``rendered``).
 
@@ -29,6 +32,7 @@ from onboard.mapping.view import MappingView
 from onboard.splat.render import render
 from onboard.tracking.gs_tracker import WarpTerms, track, warp_terms
 
+from ..evaluation.image_metrics import psnr
 from ..flight_keyframes import FlightKeyframes
 from .place_recognition import Candidate
 
@@ -38,7 +42,9 @@ class Loop:
     """One candidate and what became of it. matches / inliers: LightGlue matches and PnP inliers; accepted and
     reason ('' when accepted); T_pnp / T_match_query (4, 4): the PnP prior and the constraint (refined when the
     registration was accepted); refined: whether it was; rms_px: reprojection RMS of the inliers under the constraint;
-    correction_m / correction_deg: how far the constraint moves the query from the onboard poses; sigmas (6,):
+    correction_m / correction_deg: how far the constraint moves the query from the onboard poses; render_psnr_db /
+    render_coverage: the match's submap rendered at the PnP pose against the query image (PSNR where the silhouette
+    is > 0.99, and that mask's share of the image; NaN without a stored image); sigmas (6,):
     rotation (rad) x 3 then translation (m) x 3, GTSAM's Pose3 order; seconds: verification, registration."""
 
     query: int
@@ -55,6 +61,8 @@ class Loop:
     rms_px: float = float("nan")
     correction_m: float = float("nan")
     correction_deg: float = float("nan")
+    render_psnr_db: float = float("nan")
+    render_coverage: float = float("nan")
     sigmas: Optional[np.ndarray] = None
     seconds: dict = field(default_factory=dict)
     inlier_pairs: Optional["_Inliers"] = field(default=None, repr=False)
@@ -117,8 +125,41 @@ class LoopVerifier:
         if loop.correction_m > allowed:
             loop.reason = f"correction {loop.correction_m:.1f} m > {allowed:.1f} m the path flown can explain"
             return loop
+        if lc.min_render_psnr_db > 0:
+            loop.reason = self._render_check(loop)
+            if loop.reason:
+                return loop
         loop.accepted, loop.inlier_pairs = True, pairs
         return loop
+
+    def _query_image(self, query: int, camera) -> Optional[np.ndarray]:
+        """The query keyframe's stored image at ``camera``'s size, RGB float32 in [0, 1] (H, W, 3); None without one."""
+        image = self.keyframes.image(query)
+        if image is None:
+            return None
+        rgb = image if image.ndim == 3 else np.repeat(image[:, :, None], 3, axis=2)
+        return cv2.resize(rgb, (camera.width, camera.height), interpolation=cv2.INTER_AREA).astype(np.float32) / 255
+
+    def _render_check(self, loop: Loop) -> str:
+        """The match's submap rendered at the PnP pose against the query image: '' when it passes (or the query has
+        no stored image to compare with), else why not."""
+        kf, lc = self.keyframes, self.cfg.loop
+        camera = kf.intrinsics.scaled(lc.render_scale)
+        image = self._query_image(loop.query, camera)
+        if image is None:
+            return ""
+        with torch.no_grad():
+            out = render(kf.map_submap(loop.match).gaussians, camera, kf.nodes[loop.match].T_world_cam @ loop.T_pnp)
+        mask = out.silhouette.numpy() > 0.99
+        loop.render_coverage = float(mask.mean())
+        if loop.render_coverage < lc.min_render_coverage:
+            return (f"the match's submap covers {loop.render_coverage:.0%} of the query's view < "
+                    f"{lc.min_render_coverage:.0%}")
+        loop.render_psnr_db = psnr(out.color.numpy(), image, mask)
+        if loop.render_psnr_db < lc.min_render_psnr_db:
+            return (f"the match's submap rendered at the loop pose: {loop.render_psnr_db:.1f} dB < "
+                    f"{lc.min_render_psnr_db:.1f} dB against the query image")
+        return ""
 
     def injected(self, query: int, match: int, T_match_query: np.ndarray) -> Loop:
         """A loop passed without verification (a test of what follows it), with the minimum inliers' sigmas and no
@@ -145,21 +186,19 @@ class LoopVerifier:
         """Register the query keyframe into the match's submap from the PnP prior (render + warp loss)."""
         t0 = time.perf_counter()
         kf, cfg = self.keyframes, self.cfg
-        image = kf.image(loop.query)
-        if image is None:
+        camera = kf.intrinsics.scaled(cfg.loop.render_scale)
+        small = self._query_image(loop.query, camera)
+        if small is None:
             loop.refine_reason = "the query keyframe has no stored image"
             return
         gaussians = kf.map_submap(loop.match).gaussians
-        camera = kf.intrinsics.scaled(cfg.loop.render_scale)
-        rgb = image if image.ndim == 3 else np.repeat(image[:, :, None], 3, axis=2)
-        small = cv2.resize(rgb, (camera.width, camera.height), interpolation=cv2.INTER_AREA).astype(np.float32) / 255
         T_world_match = kf.nodes[loop.match].T_world_cam
         T_start = T_world_match @ loop.T_pnp
         view = MappingView(kf.nodes[loop.query].keyframe_id, camera, torch.from_numpy(small),
                            torch.zeros(camera.height, camera.width), T_start, np.zeros((0, 3)))
         descriptor_map = None
         if self.extractor is not None and cfg.tracking.gamma > 0:
-            descriptor_map = self.extractor.extract(image, with_descriptor_map=True).descriptor_map
+            descriptor_map = self.extractor.extract(kf.image(loop.query), with_descriptor_map=True).descriptor_map
         if cfg.loop.warp_points == "rendered":
             with torch.no_grad():
                 rendered = render(gaussians, camera, T_world_match)
