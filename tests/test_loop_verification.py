@@ -107,3 +107,14 @@ def test_a_place_alike_only_in_its_features_is_refused_by_the_render_check(two_v
     assert "rendered at the loop pose" in loop.reason and "dB against the query image" in loop.reason
     unchecked = cfg.model_copy(update={"loop": cfg.loop.model_copy(update={"min_render_psnr_db": 0.0})})
     assert LoopVerifier(other, unchecked, LightGlueMatcher(cfg.features), extractor).verify(Candidate(1, 0, 0.9)).accepted
+
+
+def test_a_match_submap_that_does_not_cover_the_query_view_is_refused(two_views):
+    kf, cfg, extractor, _ = two_views
+    match = kf.submaps[0]
+    empty = match.gaussians.select(torch.zeros(len(match.gaussians), dtype=torch.bool))
+    other = FlightKeyframes([Submap(0, empty, match.keyframes, match.images), kf.submaps[1]], CAMERA,
+                            segment_starts=(0, 1))
+    loop = LoopVerifier(other, cfg, LightGlueMatcher(cfg.features), extractor).verify(Candidate(1, 0, 0.9))
+    assert not loop.accepted and loop.render_coverage == 0.0
+    assert "covers 0% of the query's view" in loop.reason
