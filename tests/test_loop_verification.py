@@ -91,16 +91,22 @@ def test_a_correction_the_path_cannot_explain_is_refused(two_views):
     assert not loop.accepted and "the path flown can explain" in loop.reason
 
 
+def _with_match_gaussians(kf, gaussians):
+    """The two views' keyframes with the match's submap holding ``gaussians`` (its keyframe database unchanged)."""
+    match = kf.submaps[0]
+    return FlightKeyframes([Submap(0, gaussians, match.keyframes, match.images), kf.submaps[1]], CAMERA,
+                           segment_starts=(0, 1))
+
+
 def test_a_place_alike_only_in_its_features_is_refused_by_the_render_check(two_views):
     kf, cfg, extractor, _ = two_views
     # the same keypoints and 3D points (a repeated texture matches as well as the place itself), but the match's
     # submap holds another look: its Gaussians' colors shuffled
-    match = kf.submaps[0]
-    shuffled = match.gaussians.select(torch.ones(len(match.gaussians), dtype=torch.bool))
+    gaussians = kf.submaps[0].gaussians
+    shuffled = gaussians.select(torch.ones(len(gaussians), dtype=torch.bool))
     with torch.no_grad():
         shuffled.colors.copy_(shuffled.colors[torch.randperm(len(shuffled), generator=torch.Generator().manual_seed(0))])
-    other = FlightKeyframes([Submap(0, shuffled, match.keyframes, match.images), kf.submaps[1]], CAMERA,
-                            segment_starts=(0, 1))
+    other = _with_match_gaussians(kf, shuffled)
     loop = LoopVerifier(other, cfg, LightGlueMatcher(cfg.features), extractor).verify(Candidate(1, 0, 0.9))
     assert loop.inliers >= 100 and not loop.accepted
     assert loop.render_psnr_db < cfg.loop.min_render_psnr_db
@@ -111,10 +117,8 @@ def test_a_place_alike_only_in_its_features_is_refused_by_the_render_check(two_v
 
 def test_a_match_submap_that_does_not_cover_the_query_view_is_refused(two_views):
     kf, cfg, extractor, _ = two_views
-    match = kf.submaps[0]
-    empty = match.gaussians.select(torch.zeros(len(match.gaussians), dtype=torch.bool))
-    other = FlightKeyframes([Submap(0, empty, match.keyframes, match.images), kf.submaps[1]], CAMERA,
-                            segment_starts=(0, 1))
+    gaussians = kf.submaps[0].gaussians
+    other = _with_match_gaussians(kf, gaussians.select(torch.zeros(len(gaussians), dtype=torch.bool)))
     loop = LoopVerifier(other, cfg, LightGlueMatcher(cfg.features), extractor).verify(Candidate(1, 0, 0.9))
     assert not loop.accepted and loop.render_coverage == 0.0
     assert "covers 0% of the query's view" in loop.reason

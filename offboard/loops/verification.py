@@ -20,7 +20,6 @@ import time
 from dataclasses import dataclass, field
 from typing import Optional
 
-import cv2
 import numpy as np
 import torch
 
@@ -34,6 +33,7 @@ from onboard.tracking.gs_tracker import WarpTerms, track, warp_terms
 
 from ..evaluation.image_metrics import psnr
 from ..flight_keyframes import FlightKeyframes
+from ..refine.structure import resize_rgb
 from .place_recognition import Candidate
 
 
@@ -132,22 +132,14 @@ class LoopVerifier:
         loop.accepted, loop.inlier_pairs = True, pairs
         return loop
 
-    def _query_image(self, query: int, camera) -> Optional[np.ndarray]:
-        """The query keyframe's stored image at ``camera``'s size, RGB float32 in [0, 1] (H, W, 3); None without one."""
-        image = self.keyframes.image(query)
-        if image is None:
-            return None
-        rgb = image if image.ndim == 3 else np.repeat(image[:, :, None], 3, axis=2)
-        return cv2.resize(rgb, (camera.width, camera.height), interpolation=cv2.INTER_AREA).astype(np.float32) / 255
-
     def _render_check(self, loop: Loop) -> str:
         """The match's submap rendered at the PnP pose against the query image: '' when it passes (or the query has
         no stored image to compare with), else why not."""
         kf, lc = self.keyframes, self.cfg.loop
-        camera = kf.intrinsics.scaled(lc.render_scale)
-        image = self._query_image(loop.query, camera)
+        image = kf.image(loop.query)
         if image is None:
             return ""
+        camera = kf.intrinsics.scaled(lc.render_scale)
         with torch.no_grad():
             out = render(kf.map_submap(loop.match).gaussians, camera, kf.nodes[loop.match].T_world_cam @ loop.T_pnp)
         mask = out.silhouette.numpy() > 0.99
@@ -155,7 +147,7 @@ class LoopVerifier:
         if loop.render_coverage < lc.min_render_coverage:
             return (f"the match's submap covers {loop.render_coverage:.0%} of the query's view < "
                     f"{lc.min_render_coverage:.0%}")
-        loop.render_psnr_db = psnr(out.color.numpy(), image, mask)
+        loop.render_psnr_db = psnr(out.color.numpy(), resize_rgb(image, camera).numpy(), mask)
         if loop.render_psnr_db < lc.min_render_psnr_db:
             return (f"the match's submap rendered at the loop pose: {loop.render_psnr_db:.1f} dB < "
                     f"{lc.min_render_psnr_db:.1f} dB against the query image")
@@ -186,19 +178,19 @@ class LoopVerifier:
         """Register the query keyframe into the match's submap from the PnP prior (render + warp loss)."""
         t0 = time.perf_counter()
         kf, cfg = self.keyframes, self.cfg
-        camera = kf.intrinsics.scaled(cfg.loop.render_scale)
-        small = self._query_image(loop.query, camera)
-        if small is None:
+        image = kf.image(loop.query)
+        if image is None:
             loop.refine_reason = "the query keyframe has no stored image"
             return
         gaussians = kf.map_submap(loop.match).gaussians
+        camera = kf.intrinsics.scaled(cfg.loop.render_scale)
         T_world_match = kf.nodes[loop.match].T_world_cam
         T_start = T_world_match @ loop.T_pnp
-        view = MappingView(kf.nodes[loop.query].keyframe_id, camera, torch.from_numpy(small),
+        view = MappingView(kf.nodes[loop.query].keyframe_id, camera, resize_rgb(image, camera),
                            torch.zeros(camera.height, camera.width), T_start, np.zeros((0, 3)))
         descriptor_map = None
         if self.extractor is not None and cfg.tracking.gamma > 0:
-            descriptor_map = self.extractor.extract(kf.image(loop.query), with_descriptor_map=True).descriptor_map
+            descriptor_map = self.extractor.extract(image, with_descriptor_map=True).descriptor_map
         if cfg.loop.warp_points == "rendered":
             with torch.no_grad():
                 rendered = render(gaussians, camera, T_world_match)
